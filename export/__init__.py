@@ -1,0 +1,1 @@
+"""Stage-by-stage ONNX export of the SHARP reference models (`sharp-export`)."""

@@ -1,0 +1,262 @@
+"""Trace a stage to ONNX, keep every contract input, simplify, stamp metadata, check, and prove parity."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import TensorProto, helper
+
+from export.stage import ExportStage
+from runtime import contract as C
+from runtime.facts import stage_facts
+
+OPSET = 17
+
+_ONNX_DTYPES = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64, "float16": TensorProto.FLOAT16}
+
+
+class ExportError(Exception):
+    """Export failed in a way the user should hear about (parity, checker, I/O)."""
+
+
+@dataclass
+class ExportResult:
+    path: Path
+    stage: str
+    sha256: str
+    max_abs_diff: dict[str, float]
+    simplified: bool
+    simplify_note: str
+    untrained: bool
+    weights: str
+    source: str
+    io: dict
+
+    def manifest_entry(self) -> dict:
+        return {
+            "file": self.path.name,
+            "stage": self.stage,
+            "sha256": self.sha256,
+            "contract_version": C.CONTRACT_VERSION,
+            "weights": self.weights,
+            "untrained": self.untrained,
+            "source": self.source,
+            "simplified": self.simplified,
+            "simplify_note": self.simplify_note,
+            "parity_max_abs_diff": self.max_abs_diff,
+            "io": self.io,
+        }
+
+
+def versions() -> dict[str, str]:
+    import onnxruntime
+
+    try:
+        from importlib.metadata import version
+
+        sharp = version("sharp-edge")
+    except Exception:
+        sharp = "unknown"
+    return {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+            "sharp-edge": sharp, "opset": str(OPSET)}
+
+
+def _dynamic_axes(contract: C.StageContract) -> dict[str, dict[int, str]]:
+    axes: dict[str, dict[int, str]] = {}
+    for t in contract.inputs + contract.outputs:
+        dyn = {i: d for i, d in enumerate(t.shape) if isinstance(d, str)}
+        if dyn:
+            axes[t.name] = dyn
+    return axes
+
+
+def trace(stage: ExportStage) -> onnx.ModelProto:
+    """torch -> ONNX with the TorchScript exporter (no onnxscript needed), named per the contract."""
+    c = stage.contract
+    buf = io.BytesIO()
+    stage.module.eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            stage.module,
+            stage.example_inputs,
+            buf,
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=[t.name for t in c.inputs],
+            output_names=[t.name for t in c.outputs],
+            dynamic_axes=_dynamic_axes(c),
+            do_constant_folding=True,
+        )
+    model = onnx.load_from_string(buf.getvalue())
+    restore_inputs(model, c)
+    return model
+
+
+def restore_inputs(model: onnx.ModelProto, contract: C.StageContract) -> None:
+    """Put back contract inputs the tracer pruned as unused, in contract order, with contract shapes."""
+    present = {i.name: i for i in model.graph.input}
+    wanted = []
+    for t in contract.inputs:
+        if t.name in present:
+            wanted.append(present[t.name])
+        else:
+            wanted.append(helper.make_tensor_value_info(t.name, _ONNX_DTYPES[t.dtype], list(t.shape)))
+    others = [i for i in model.graph.input if i.name not in {t.name for t in contract.inputs}]
+    del model.graph.input[:]
+    model.graph.input.extend(wanted + others)
+
+
+def simplify(model: onnx.ModelProto, contract: C.StageContract) -> tuple[onnx.ModelProto, bool, str]:
+    """onnxsim where it works; on failure keep the traced graph and say so."""
+    try:
+        import onnxsim
+
+        simplified, ok = onnxsim.simplify(model)
+    except Exception as e:  # onnxsim raises plain RuntimeErrors from C++
+        return model, False, f"onnxsim failed, unsimplified graph kept: {str(e).splitlines()[0][:200]}"
+    if not ok:
+        return model, False, "onnxsim could not validate its result, unsimplified graph kept"
+    restore_inputs(simplified, contract)
+    return simplified, True, "simplified with onnxsim"
+
+
+def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str) -> None:
+    c = stage.contract
+    facts = stage_facts(c.stage)
+    facts.update(stage.extra_facts)
+    meta = {
+        C.META_STAGE: c.stage,
+        C.META_CONTRACT: C.CONTRACT_VERSION,
+        C.META_WEIGHTS: stage.weights,
+        C.META_UNTRAINED: "true" if stage.untrained else "false",
+        C.META_FACTS: C.encode(facts),
+        C.META_VERSIONS: C.encode(versions()),
+        C.META_IO: C.encode(c.as_dict()),
+        "sharp.source": stage.source,
+        "sharp.simplify": simplify_note,
+    }
+    del model.metadata_props[:]
+    for k, v in meta.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    model.producer_name = "sharp-edge"
+    model.doc_string = (
+        ("UNTRAINED: deterministic initialisation, outputs are meaningless. " if stage.untrained else "")
+        + f"SHARP Edge {c.stage} stage, contract {C.CONTRACT_VERSION}. {c.doc}"
+    )
+
+
+def run_onnx(data: bytes | str | Path, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    src = data if isinstance(data, bytes) else str(data)
+    sess = ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    return dict(zip(names, sess.run(names, inputs)))
+
+
+def parity(model_bytes: bytes, stage: ExportStage) -> dict[str, float]:
+    """Run the written graph in onnxruntime and the oracle in torch on the same sample; max abs diff."""
+    c = stage.contract
+    sample = stage.check_inputs or stage.example_inputs
+    ref_fn = stage.reference or stage.module
+    with torch.no_grad():
+        ref = ref_fn(*sample)
+    ref = ref if isinstance(ref, (tuple, list)) else (ref,)
+    got = run_onnx(model_bytes, {t.name: x.numpy() for t, x in zip(c.inputs, sample)})
+    diffs: dict[str, float] = {}
+    for t, r in zip(c.outputs, ref):
+        g = got[t.name]
+        r = r.detach().cpu().numpy()
+        if g.shape != r.shape:
+            raise ExportError(f"{c.stage}: output {t.name} has shape {g.shape} in ONNX, {r.shape} in torch")
+        diffs[t.name] = float(np.max(np.abs(g.astype(np.float64) - r.astype(np.float64)))) if r.size else 0.0
+    return diffs
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temporary file in the same folder, then rename: no half-written file under `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResult:
+    """The whole path for one stage; raises ExportError (nothing written) if parity fails."""
+    import hashlib
+
+    c = stage.contract
+    if stage.untrained:
+        log(f"WARNING: {c.stage}: no weights given, exporting an UNTRAINED model (deterministic init)")
+    model = trace(stage)
+    note = "simplification disabled"
+    simplified = False
+    if stage.simplify:
+        model, simplified, note = simplify(model, c)
+    stamp(model, stage, note)
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except Exception as e:
+        raise ExportError(f"{c.stage}: onnx.checker rejected the graph: {e}") from None
+    names = [i.name for i in model.graph.input]
+    if names[: len(c.inputs)] != [t.name for t in c.inputs]:
+        raise ExportError(f"{c.stage}: graph inputs {names} do not match the contract")
+    data = model.SerializeToString()
+    diffs = parity(data, stage)
+    bad = {k: v for k, v in diffs.items() if v > stage.tolerances.get(k, 0.0)}
+    if bad:
+        raise ExportError(
+            f"{c.stage}: ONNX output differs from the torch reference beyond tolerance: "
+            + ", ".join(f"{k} {v:.3g} > {stage.tolerances.get(k, 0.0):.3g}" for k, v in bad.items())
+        )
+    path = Path(out_dir) / stage.file_name
+    atomic_write_bytes(path, data)
+    log(f"{c.stage}: wrote {path.name} ({len(data) / 1e6:.1f} MB, {note}); parity max |diff| "
+        + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
+    return ExportResult(
+        path=path, stage=c.stage, sha256=hashlib.sha256(data).hexdigest(), max_abs_diff=diffs,
+        simplified=simplified, simplify_note=note, untrained=stage.untrained, weights=stage.weights,
+        source=stage.source, io=c.as_dict(),
+    )
+
+
+def write_manifest(out_dir: Path, results: list[ExportResult]) -> Path:
+    """Merge into DIR/manifest.json so stages exported in separate runs stay listed."""
+    path = Path(out_dir) / C.MANIFEST_NAME
+    entries: dict[str, dict] = {}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+            entries = {e["file"]: e for e in old.get("files", [])}
+        except (ValueError, KeyError, TypeError):
+            print(f"WARNING: {path} was unreadable and is rewritten", file=sys.stderr)
+    for r in results:
+        entries = {f: e for f, e in entries.items() if e.get("stage") != r.stage or f == r.path.name}
+        entries[r.path.name] = r.manifest_entry()
+    doc = {
+        "format": "sharp-edge manifest",
+        "contract_version": C.CONTRACT_VERSION,
+        "versions": versions(),
+        "untrained": any(e.get("untrained") for e in entries.values()),
+        "files": sorted(entries.values(), key=lambda e: e["file"]),
+    }
+    atomic_write_bytes(path, (json.dumps(doc, indent=2) + "\n").encode())
+    return path

@@ -1,0 +1,1 @@
+"""Torch-free onnxruntime pipeline: numpy, opencv and onnxruntime only."""

@@ -1,0 +1,123 @@
+"""The ONNX I/O contract: the public interface between `export/` and `runtime/`.
+
+Each stage graph has fixed input/output names, dtypes and shapes (symbolic dims are strings) and a set
+of metadata keys. Bump CONTRACT_VERSION on any change to a name, shape, meaning or metadata key; the
+runtime refuses files whose major version differs from its own.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+CONTRACT_VERSION = "1.0"
+
+Dim = int | str  # an int is fixed, a string is a symbolic (dynamic) dimension
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    name: str
+    shape: tuple[Dim, ...]
+    dtype: str = "float32"
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class StageContract:
+    stage: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    doc: str = ""
+    optional_outputs: tuple[TensorSpec, ...] = field(default_factory=tuple)
+
+    def as_dict(self) -> dict:
+        def spec(t: TensorSpec) -> dict:
+            return {"name": t.name, "shape": list(t.shape), "dtype": t.dtype}
+
+        return {
+            "inputs": [spec(t) for t in self.inputs],
+            "outputs": [spec(t) for t in self.outputs],
+        }
+
+
+B = "batch"
+
+POSE = StageContract(
+    stage="pose",
+    doc="SHARP-masked EffHandEgoNet3D with in-graph resize, masking, normalisation and pinhole lifting.",
+    inputs=(
+        TensorSpec("image", (B, 3, 512, 512), doc="RGB in [0,1], the frame already resized to 512x512"),
+        TensorSpec("depth", (B, 1, "depth_h", "depth_w"), doc="relative inverse depth at any size"),
+        TensorSpec("K", (B, 3, 3), doc="pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]] of the original frame"),
+        TensorSpec("image_size", (B, 2), doc="(W, H) of the original frame in pixels"),
+        TensorSpec("threshold", (1,), doc="keep pixels with depth / per-image max >= threshold"),
+    ),
+    outputs=(
+        TensorSpec("heatmaps", (B, 42, 128, 128), doc="sigmoid heatmaps, left hand joints first"),
+        TensorSpec("handedness", (B, 2, 2), doc="logits (left, right) x (absent, present)"),
+        TensorSpec("z", (B, 42), doc="per-joint camera-space depth in mm"),
+        TensorSpec("uv", (B, 42, 2), doc="soft-argmax joints in original-frame pixels"),
+        TensorSpec("xyz", (B, 42, 3), doc="camera-space joints in mm"),
+    ),
+)
+
+ACTION = StageContract(
+    stage="action",
+    doc="SHARP Hand3DActionTransformer over one clip of 20 frame vectors.",
+    inputs=(TensorSpec("frames", (B, 20, 135), doc="frame vectors, layout in metadata"),),
+    outputs=(TensorSpec("logits", (B, 36), doc="action logits, class index = H2O action_label - 1"),),
+)
+
+DEPTH = StageContract(
+    stage="depth",
+    doc="DPT-Hybrid (MiDaS v3) relative inverse depth; the graph applies (x - 0.5) / 0.5.",
+    inputs=(TensorSpec("image", (B, 3, 384, 384), doc="RGB in [0,1], the frame squashed to 384x384"),),
+    outputs=(TensorSpec("depth", (B, 384, 384), doc="relative inverse depth (larger = nearer)"),),
+)
+
+FRAME = StageContract(
+    stage="frame",
+    doc="Fused per-frame graph: depth + SHARP mask + pose in one graph.",
+    inputs=(
+        TensorSpec("image_depth", (B, 3, 384, 384), doc="RGB in [0,1], the frame squashed to 384x384"),
+        TensorSpec("image", (B, 3, 512, 512), doc="RGB in [0,1], the frame resized to 512x512"),
+        TensorSpec("K", (B, 3, 3)),
+        TensorSpec("image_size", (B, 2)),
+        TensorSpec("threshold", (1,)),
+    ),
+    outputs=POSE.outputs + (TensorSpec("depth", (B, 384, 384)),),
+)
+
+DETECTOR = StageContract(
+    stage="detector",
+    doc="YOLOv7 decoded pre-NMS predictions on a 640x640 letterboxed frame.",
+    inputs=(TensorSpec("images", (B, 3, 640, 640), doc="RGB in [0,1], letterboxed"),),
+    outputs=(
+        TensorSpec("predictions", (B, "anchors", "5+nc"), doc="xywh (input px), objectness, class scores"),
+    ),
+)
+
+STAGES: dict[str, StageContract] = {c.stage: c for c in (DEPTH, POSE, ACTION, DETECTOR, FRAME)}
+
+# --- Metadata ----------------------------------------------------------------------------------------
+# Every ONNX file carries these keys in metadata_props; values are strings (JSON where structured).
+META_STAGE = "sharp.stage"
+META_CONTRACT = "sharp.contract_version"
+META_WEIGHTS = "sharp.weights"  # sha256 of the source checkpoint, or "untrained"
+META_UNTRAINED = "sharp.untrained"  # "true" / "false"
+META_FACTS = "sharp.facts"  # JSON: the stage's constants (normalisation, sizes, thresholds, names, layout)
+META_VERSIONS = "sharp.versions"  # JSON: torch / onnx / sharp-edge versions used to export
+META_IO = "sharp.io"  # JSON: the contract's inputs and outputs
+UNTRAINED = "untrained"
+REQUIRED_META = (META_STAGE, META_CONTRACT, META_WEIGHTS, META_UNTRAINED, META_FACTS, META_VERSIONS, META_IO)
+
+MANIFEST_NAME = "manifest.json"
+
+
+def major(version: str) -> int:
+    return int(version.split(".")[0])
+
+
+def encode(value: object) -> str:
+    return value if isinstance(value, str) else json.dumps(value, sort_keys=True)

@@ -1,0 +1,133 @@
+"""The facts every stage agrees on, in one torch-free place.
+
+The exporter writes these into each ONNX file's metadata and the runtime reads them back from there;
+this module is the single source both sides are built from, so nothing is typed twice.
+"""
+
+from __future__ import annotations
+
+# --- Hands -------------------------------------------------------------------------------------
+HANDS: tuple[str, str] = ("left", "right")
+JOINTS_PER_HAND = 21
+NUM_JOINTS = 2 * JOINTS_PER_HAND  # 42: joints 0..20 left hand, 21..41 right hand
+JOINT_NAMES: tuple[str, ...] = (
+    "wrist",
+    "thumb_1", "thumb_2", "thumb_3", "thumb_4",
+    "index_1", "index_2", "index_3", "index_4",
+    "middle_1", "middle_2", "middle_3", "middle_4",
+    "ring_1", "ring_2", "ring_3", "ring_4",
+    "little_1", "little_2", "little_3", "little_4",
+)
+# Bones of one hand as (parent, child) joint indices, for drawing.
+HAND_BONES: tuple[tuple[int, int], ...] = tuple(
+    (0 if j % 4 == 1 else j - 1, j) for j in range(1, JOINTS_PER_HAND)
+)
+
+# --- Camera ------------------------------------------------------------------------------------
+# H2O cam4 intrinsics as the SHARP authors use them, at 1280x720.
+H2O_INTRINSICS: dict[str, float] = {
+    "fx": 636.6593017578125,
+    "fy": 636.251953125,
+    "cx": 635.283881879317,
+    "cy": 366.8740353496978,
+    "width": 1280,
+    "height": 720,
+}
+H2O_FRAME_SIZE: tuple[int, int] = (1280, 720)  # (W, H)
+
+# --- Masking and pose net ---------------------------------------------------------------------
+IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
+IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+POSE_INPUT_SIZE = 512
+HEATMAP_SIZE = 128
+DEFAULT_THRESHOLD = 120.0 / 255.0  # keep pixels whose depth / per-image max >= this
+
+# --- Depth net (DPT-Hybrid, as the authors ran it through Hugging Face) -------------------------
+DEPTH_INPUT_SIZE = 384
+DEPTH_MEAN: tuple[float, float, float] = (0.5, 0.5, 0.5)
+DEPTH_STD: tuple[float, float, float] = (0.5, 0.5, 0.5)
+DEPTH_RESIZE = "bilinear squash to 384x384, no aspect preservation"
+
+# --- Detector (YOLOv7) ----------------------------------------------------------------------------
+DETECTOR_INPUT_SIZE = 640
+LETTERBOX_PAD_VALUE = 114
+DETECTOR_CONF_THRESHOLD = 0.25
+DETECTOR_IOU_THRESHOLD = 0.45
+
+# --- H2O classes ------------------------------------------------------------------------------
+# Object ids as in H2O's obj_pose files; 0 is "no object". The detector's class i is object id i+1.
+H2O_OBJECTS: tuple[str, ...] = (
+    "background", "book", "espresso", "lotion", "spray", "milk", "cocoa", "chips", "cappuccino",
+)
+_OBJ = H2O_OBJECTS[1:]
+# Action class index = H2O action_label - 1.
+H2O_ACTIONS: tuple[str, ...] = (
+    *(f"grab {o}" for o in _OBJ),
+    *(f"place {o}" for o in _OBJ),
+    "open lotion", "open milk", "open chips", "close lotion", "close milk", "close chips",
+    "pour milk", "take out espresso", "take out cocoa", "take out chips", "take out cappuccino",
+    "put in espresso", "put in cocoa", "put in cappuccino", "apply lotion", "apply spray",
+    "read book", "read espresso", "spray spray", "squeeze lotion",
+)
+
+# --- Frame vector (one per frame, 20 per clip) -------------------------------------------------------
+CLIP_LENGTH = 20
+FRAME_VECTOR_LENGTH = 135
+FRAME_VECTOR_LAYOUT: dict[str, tuple[int, int]] = {
+    # name: (start, stop) into the 135 numbers
+    "left_hand": (0, 63),     # 21 x (u/W, v/H, z in metres), interleaved
+    "right_hand": (63, 126),
+    "object_box": (126, 134),  # (xmin,ymin) (xmax,ymin) (xmin,ymax) (xmax,ymax), each (x/W, y/H)
+    "object_label": (134, 135),  # H2O object id as a raw number, 0 = none
+}
+
+assert len(H2O_ACTIONS) == 36 and len(H2O_OBJECTS) == 9
+assert FRAME_VECTOR_LAYOUT["object_label"][1] == FRAME_VECTOR_LENGTH
+
+
+def stage_facts(stage: str) -> dict:
+    """The constants a runtime needs for one stage; the exporter writes exactly this into the file."""
+    common = {"hands": list(HANDS), "joint_names": list(JOINT_NAMES), "num_joints": NUM_JOINTS}
+    if stage == "pose":
+        return {
+            **common,
+            "input_size": [POSE_INPUT_SIZE, POSE_INPUT_SIZE],
+            "heatmap_size": HEATMAP_SIZE,
+            "mean": list(IMAGENET_MEAN),
+            "std": list(IMAGENET_STD),
+            "normalisation": "in graph: (x - mean) / std on RGB in [0,1]",
+            "resize": "bilinear to 512x512 (cv2.INTER_LINEAR)",
+            "default_threshold": DEFAULT_THRESHOLD,
+            "z_unit": "mm",
+        }
+    if stage == "action":
+        return {
+            "clip_length": CLIP_LENGTH,
+            "frame_vector_length": FRAME_VECTOR_LENGTH,
+            "frame_vector_layout": {k: list(v) for k, v in FRAME_VECTOR_LAYOUT.items()},
+            "frame_vector_z_unit": "m",
+            "action_names": list(H2O_ACTIONS),
+            "object_names": list(H2O_OBJECTS),
+        }
+    if stage == "depth":
+        return {
+            "input_size": [DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE],
+            "mean": list(DEPTH_MEAN),
+            "std": list(DEPTH_STD),
+            "normalisation": "in graph: (x - 0.5) / 0.5 on RGB in [0,1]",
+            "resize": DEPTH_RESIZE,
+            "default_threshold": DEFAULT_THRESHOLD,
+        }
+    if stage == "detector":
+        return {
+            "input_size": [DETECTOR_INPUT_SIZE, DETECTOR_INPUT_SIZE],
+            "letterbox_pad_value": LETTERBOX_PAD_VALUE,
+            "normalisation": "RGB / 255, no mean/std",
+            "conf_threshold": DETECTOR_CONF_THRESHOLD,
+            "iou_threshold": DETECTOR_IOU_THRESHOLD,
+            "object_names": list(H2O_OBJECTS),
+            "class_to_object_id": "object id = class index + 1",
+        }
+    if stage == "frame":
+        return {"depth": stage_facts("depth"), "pose": stage_facts("pose")}
+    raise KeyError(f"unknown stage {stage!r}")
