@@ -1,0 +1,493 @@
+"""DPT-Hybrid (MiDaS v3.0), the pseudo-depth network SHARP uses, with the Hugging Face state-dict layout.
+
+Written in plain torch so a user's `Intel/dpt-hybrid-midas` snapshot loads key for key (see
+`sharp_ref.dpt_loading`) without transformers or timm. Structure, at the only size the HF model
+accepts (384x384):
+
+  BiT-R50 stem + 3 stages (weight-standardised convs, TF "SAME" padding, GroupNorm)   -> 1024@24x24
+  1x1 patch projection -> 576 tokens + CLS + position embeddings -> ViT-B/16 (12 pre-LN blocks)
+  reassemble: BiT stage-1/2 maps as they are, ViT blocks 8 and 11 via readout "project"
+  neck 3x3 convs to 256 -> RefineNet-style fusion (deepest first) -> head -> ReLU -> (B,384,384)
+
+The output is relative inverse depth (larger = nearer), affine-invariant, not metric.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from runtime.facts import DEPTH_INPUT_SIZE, DEPTH_MEAN, DEPTH_STD
+
+# Architecture values of the Intel/dpt-hybrid-midas config (facts in the project's dpt_hybrid notes).
+HIDDEN = 768
+LAYERS = 12
+HEADS = 12
+MLP_HIDDEN = 3072
+PATCH = 16
+GRID = DEPTH_INPUT_SIZE // PATCH  # 24
+BIT_STEM = 64
+BIT_DEPTHS = (3, 4, 9)
+BIT_WIDTHS = (256, 512, 1024)
+GROUPS = 32
+NECK_WIDTHS = (256, 512, 768, 768)
+FUSION = 256
+VIT_TAPS = (8, 11)  # 0-based ViT blocks feeding reassemble stages 2 and 3, taken before the final LN
+WS_EPS = 1e-8  # weight standardisation
+GN_EPS = 1e-5
+LN_EPS = 1e-12
+INIT_SEED = 0
+INIT_STD = 0.02
+
+
+def same_padding(size: int, kernel: int, stride: int, dilation: int = 1) -> tuple[int, int]:
+    """TF "SAME": total = max((ceil(n/s)-1)*s + (k-1)*d + 1 - n, 0), the smaller half first."""
+    total = max((math.ceil(size / stride) - 1) * stride + (kernel - 1) * dilation + 1 - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, dilation: int = 1) -> torch.Tensor:
+    """Zero-pad for SAME. Sizes are Python ints, so an export freezes them into a constant Pad."""
+    top, bottom = same_padding(int(x.shape[-2]), kernel, stride, dilation)
+    left, right = same_padding(int(x.shape[-1]), kernel, stride, dilation)
+    if top or bottom or left or right:
+        x = F.pad(x, (left, right, top, bottom))
+    return x
+
+
+def standardise_weight(w: torch.Tensor, eps: float = WS_EPS) -> torch.Tensor:
+    """Each output filter to mean 0 and unit biased variance over (in, kh, kw), as BiT does."""
+    flat = w.reshape(w.shape[0], -1)
+    mean = flat.mean(dim=1, keepdim=True)
+    var = flat.var(dim=1, unbiased=False, keepdim=True)
+    return ((flat - mean) / torch.sqrt(var + eps)).reshape_as(w)
+
+
+class StdConv2dSame(nn.Conv2d):
+    """Bias-free conv with weight standardisation and SAME padding (BiT / timm StdConv2dSame).
+
+    `fold_weight_standardisation` stores the standardised weight and turns `standardise` off, so an
+    exported graph holds a plain Conv instead of a training-mode BatchNormalization on the weight.
+    """
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1) -> None:
+        super().__init__(cin, cout, kernel, stride=stride, padding=0, bias=False)
+        self.standardise = True
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = standardise_weight(self.weight) if self.standardise else self.weight
+        x = pad_same(x, self.kernel_size[0], self.stride[0])
+        return F.conv2d(x, w, None, self.stride)
+
+
+class GroupNormAct(nn.GroupNorm):
+    """GroupNorm(32) optionally followed by ReLU (HF BitGroupNormActivation)."""
+
+    def __init__(self, channels: int, act: bool = True) -> None:
+        super().__init__(GROUPS, channels, eps=GN_EPS)
+        self.act = act
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = super().forward(x)
+        return F.relu(x) if self.act else x
+
+
+class BitEmbedder(nn.Module):
+    """Stem: 7x7/2 std conv, GN + ReLU, 3x3/2 max-pool with SAME zero padding (safe after ReLU)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.convolution = StdConv2dSame(3, BIT_STEM, 7, stride=2)
+        self.norm = GroupNormAct(BIT_STEM)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(self.convolution(x))
+        return F.max_pool2d(pad_same(x, 3, 2), 3, 2)
+
+
+class BitDownsample(nn.Module):
+    """Projection shortcut of a stage's first block: strided 1x1 std conv + GN (no activation)."""
+
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv = StdConv2dSame(cin, cout, 1, stride=stride)
+        self.norm = GroupNormAct(cout, act=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.conv(x))
+
+
+class BitBottleneck(nn.Module):
+    """Non-pre-activation bottleneck: 1x1, 3x3 (carries the stride), 1x1, plus shortcut, then ReLU."""
+
+    def __init__(self, cin: int, cout: int, stride: int, first: bool) -> None:
+        super().__init__()
+        mid = cout // 4
+        self.downsample = BitDownsample(cin, cout, stride) if first else None
+        self.conv1 = StdConv2dSame(cin, mid, 1)
+        self.norm1 = GroupNormAct(mid)
+        self.conv2 = StdConv2dSame(mid, mid, 3, stride=stride)
+        self.norm2 = GroupNormAct(mid)
+        self.conv3 = StdConv2dSame(mid, cout, 1)
+        self.norm3 = GroupNormAct(cout, act=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shortcut = x if self.downsample is None else self.downsample(x)
+        x = self.norm1(self.conv1(x))
+        x = self.norm2(self.conv2(x))
+        x = self.norm3(self.conv3(x))
+        return F.relu(x + shortcut)
+
+
+class BitStage(nn.Module):
+    def __init__(self, cin: int, cout: int, depth: int, stride: int) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            BitBottleneck(cin if i == 0 else cout, cout, stride if i == 0 else 1, first=i == 0) for i in range(depth)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+class BitEncoder(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        cins = (BIT_STEM,) + BIT_WIDTHS[:-1]
+        self.stages = nn.ModuleList(
+            BitStage(cin, cout, depth, 1 if s == 0 else 2)
+            for s, (cin, cout, depth) in enumerate(zip(cins, BIT_WIDTHS, BIT_DEPTHS))
+        )
+
+
+class BitModel(nn.Module):
+    """BiT-R50 stem and stages 1-3; returns every stage's map (256@96, 512@48, 1024@24 at 384 input)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.embedder = BitEmbedder()
+        self.encoder = BitEncoder()
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.embedder(x)
+        maps = []
+        for stage in self.encoder.stages:
+            x = stage(x)
+            maps.append(x)
+        return maps
+
+
+class BitBackbone(nn.Module):
+    """Holds the BiT model at `.bit`, as in the HF key layout."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bit = BitModel()
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return self.bit(x)
+
+
+class HybridEmbeddings(nn.Module):
+    """BiT stage-3 map -> 1x1 conv to 768 -> 576 row-major tokens, CLS prepended, position added.
+
+    Also returns the BiT stage-1 and stage-2 maps, which skip the transformer to feed the neck.
+    HF bilinear-resizes the 24x24 position grid to 24x24, an identity, so it is not done here.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, HIDDEN))
+        self.position_embeddings = nn.Parameter(torch.zeros(1, GRID * GRID + 1, HIDDEN))
+        self.backbone = BitBackbone()
+        self.projection = nn.Conv2d(BIT_WIDTHS[-1], HIDDEN, 1)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        stage1, stage2, stage3 = self.backbone(x)
+        tokens = self.projection(stage3).flatten(2).transpose(1, 2)
+        cls = self.cls_token.expand(tokens.shape[0], -1, -1)
+        return torch.cat([cls, tokens], dim=1) + self.position_embeddings, [stage1, stage2]
+
+
+class Dense(nn.Module):
+    """A Linear kept at `.dense`, so keys read `<name>.dense.weight` as in HF."""
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.dense = nn.Linear(cin, cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dense(x)
+
+
+class SelfAttention(nn.Module):
+    """Separate q/k/v projections, 12 heads of 64, softmax(q k^T / 8) v."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.query = nn.Linear(HIDDEN, HIDDEN)
+        self.key = nn.Linear(HIDDEN, HIDDEN)
+        self.value = nn.Linear(HIDDEN, HIDDEN)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        head_dim = HIDDEN // HEADS
+
+        def split(t: torch.Tensor) -> torch.Tensor:  # (B,N,768) -> (B,12,N,64) without naming B
+            return t.unflatten(-1, (HEADS, head_dim)).transpose(1, 2)
+
+        q, k, v = split(self.query(x)), split(self.key(x)), split(self.value(x))
+        attn = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(head_dim), dim=-1)
+        return (attn @ v).transpose(1, 2).flatten(2)
+
+
+class Attention(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.attention = SelfAttention()
+        self.output = Dense(HIDDEN, HIDDEN)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.output(self.attention(x))
+
+
+class VitLayer(nn.Module):
+    """Pre-LN transformer block: x + attn(LN(x)), then x + fc2(GELU(fc1(LN(x))))."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.attention = Attention()
+        self.intermediate = Dense(HIDDEN, MLP_HIDDEN)
+        self.output = Dense(MLP_HIDDEN, HIDDEN)
+        self.layernorm_before = nn.LayerNorm(HIDDEN, eps=LN_EPS)
+        self.layernorm_after = nn.LayerNorm(HIDDEN, eps=LN_EPS)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attention(self.layernorm_before(x))
+        return x + self.output(F.gelu(self.intermediate(self.layernorm_after(x))))
+
+
+class VitEncoder(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.layer = nn.ModuleList(VitLayer() for _ in range(LAYERS))
+
+
+class DPTViTHybrid(nn.Module):
+    """`dpt.*`: embeddings and the ViT; returns [BiT stage 1, BiT stage 2, ViT block 8, ViT block 11]."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.embeddings = HybridEmbeddings()
+        self.encoder = VitEncoder()
+        self.layernorm = nn.LayerNorm(HIDDEN, eps=LN_EPS)  # in the checkpoint; does not reach the depth
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        tokens, features = self.embeddings(x)
+        for i, layer in enumerate(self.encoder.layer):
+            tokens = layer(tokens)
+            if i in VIT_TAPS:
+                features.append(tokens)
+        return features
+
+
+class ReassembleLayer(nn.Module):
+    """1x1 conv on the token map, then a 3x3/2 conv for the deepest stage (factor 0.5), else nothing."""
+
+    def __init__(self, channels: int, downsample: bool) -> None:
+        super().__init__()
+        self.projection = nn.Conv2d(HIDDEN, channels, 1)
+        self.resize = nn.Conv2d(channels, channels, 3, stride=2, padding=1) if downsample else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.resize(self.projection(x))
+
+
+class ReassembleStage(nn.Module):
+    """Stages 0-1 pass BiT maps through; stages 2-3 turn tokens into (768,24,24) maps via readout "project".
+
+    Readout project: concat(patch token, CLS) on channels -> Linear 1536->768 -> GELU. Indices 0 and 1 are
+    parameter-free placeholders so the checkpoint's indices 2 and 3 line up.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            [nn.Identity(), nn.Identity(), ReassembleLayer(NECK_WIDTHS[2], False), ReassembleLayer(NECK_WIDTHS[3], True)]
+        )
+        self.readout_projects = nn.ModuleList(
+            [nn.Identity(), nn.Identity()] + [nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.GELU()) for _ in range(2)]
+        )
+
+    def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+        out = list(features[:2])
+        for i in (2, 3):
+            tokens = features[i]
+            cls, patches = tokens[:, :1], tokens[:, 1:]
+            x = self.readout_projects[i](torch.cat([patches, cls.expand_as(patches)], dim=-1))
+            out.append(self.layers[i](x.transpose(1, 2).unflatten(2, (GRID, GRID))))
+        return out
+
+
+class ResidualConvUnit(nn.Module):
+    """x + conv2(ReLU(conv1(ReLU(x)))) with biased 3x3 convs (HF DPTPreActResidualLayer, no BN)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.convolution1 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
+        self.convolution2 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.convolution2(F.relu(self.convolution1(F.relu(x))))
+
+
+def upsample2x(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
+
+
+class FusionLayer(nn.Module):
+    """1x1(up2x(RCU2(x + RCU1(skip)))); the deepest layer has no skip and never uses its RCU1."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.projection = nn.Conv2d(FUSION, FUSION, 1)
+        self.residual_layer1 = ResidualConvUnit()
+        self.residual_layer2 = ResidualConvUnit()
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
+        if skip is not None:
+            x = x + self.residual_layer1(skip)
+        return self.projection(upsample2x(self.residual_layer2(x)))
+
+
+class FusionStage(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(FusionLayer() for _ in range(4))
+
+    def forward(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        deepest_first = maps[::-1]
+        x = self.layers[0](deepest_first[0])
+        for layer, skip in zip(self.layers[1:], deepest_first[1:]):
+            x = layer(x, skip)
+        return x
+
+
+class Neck(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.reassemble_stage = ReassembleStage()
+        self.convs = nn.ModuleList(nn.Conv2d(c, FUSION, 3, padding=1, bias=False) for c in NECK_WIDTHS)
+        self.fusion_stage = FusionStage()
+
+    def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
+        maps = self.reassemble_stage(features)
+        return self.fusion_stage([conv(m) for conv, m in zip(self.convs, maps)])
+
+
+class DepthHead(nn.Module):
+    """3x3 256->128, 2x up, 3x3 128->32, ReLU, 1x1 32->1, ReLU (non-negative inverse depth)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.head = nn.Sequential(
+            nn.Conv2d(FUSION, FUSION // 2, 3, padding=1),
+            nn.Upsample(scale_factor=2, mode="bilinear", align_corners=True),
+            nn.Conv2d(FUSION // 2, 32, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(32, 1, 1),
+            nn.ReLU(),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(x).squeeze(1)
+
+
+class DPTHybrid(nn.Module):
+    """DPT-Hybrid depth estimation (HF `DPTForDepthEstimation` layout): (B,3,384,384) normalised -> (B,384,384).
+
+    The input is RGB already normalised as (x - 0.5) / 0.5; `DepthStage` takes RGB in [0,1].
+    Like the HF model it accepts only 384x384.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.dpt = DPTViTHybrid()
+        self.neck = Neck()
+        self.head = DepthHead()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if tuple(x.shape[-3:]) != (3, DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE):
+            raise ValueError(
+                f"DPT-Hybrid takes (B,3,{DEPTH_INPUT_SIZE},{DEPTH_INPUT_SIZE}) input, got {tuple(x.shape)}"
+            )
+        return self.head(self.neck(self.dpt(x)))
+
+
+class DepthStage(nn.Module):
+    """RGB in [0,1] (B,3,384,384) -> relative inverse depth (B,384,384); applies (x - mean) / std itself."""
+
+    def __init__(self, model: DPTHybrid) -> None:
+        super().__init__()
+        self.model = model
+        self.register_buffer("mean", torch.tensor(DEPTH_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(DEPTH_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.model((image - self.mean) / self.std)
+
+
+def fold_weight_standardisation(model: nn.Module) -> int:
+    """Replace every standardised conv's weight by its standardised value; returns how many were folded.
+
+    The forward is unchanged up to float rounding, but the state dict no longer equals the checkpoint's,
+    so do this on the copy that is exported, after loading.
+    """
+    n = 0
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, StdConv2dSame) and m.standardise:
+                m.weight.copy_(standardise_weight(m.weight))
+                m.standardise = False
+                n += 1
+    return n
+
+
+def init_dpt_hybrid(model: DPTHybrid, seed: int = INIT_SEED) -> None:
+    """Deterministic stand-in for real weights: N(0, 0.02) weights, zero biases, unit norms.
+
+    The head's last bias is set to 1 so the final ReLU keeps a spread-out, non-zero map; otherwise about
+    half of an untrained map would be clamped to zero and parity checks would see little.
+    """
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("bias"):
+                p.zero_()
+            elif p.ndim == 1:  # GroupNorm / LayerNorm scale
+                p.fill_(1.0)
+            else:
+                p.copy_(torch.randn(p.shape, generator=g) * INIT_STD)
+        model.head.head[4].bias.fill_(1.0)
+
+
+def build_dpt_hybrid(weights: str | Path | None = None) -> tuple[DPTHybrid, str]:
+    """DPT-Hybrid in eval mode and the sha256 of its weights ("untrained" for the seeded init).
+
+    `weights`: a Hugging Face model folder (config.json + model.safetensors or pytorch_model.bin), a single
+    weights file in the HF layout, or the original MiDaS/DPT release file (`dpt_hybrid_384.pt`,
+    `dpt_hybrid-midas-501f0c75.pt`); see `sharp_ref.dpt_loading`.
+    """
+    from sharp_ref.dpt_loading import load_dpt_hybrid_weights
+
+    model = DPTHybrid()
+    init_dpt_hybrid(model)
+    tag = "untrained"
+    if weights is not None:
+        tag = load_dpt_hybrid_weights(model, weights)
+    return model.eval(), tag

@@ -1,0 +1,54 @@
+"""The stage graphs as torch modules: exactly what `export/` traces, with the contract's I/O order.
+
+Each wraps a reference network with the pre/post-processing the contract puts inside the graph, so
+the ONNX file needs no torch-side code around it and the runtime only resizes frames.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from runtime.facts import IMAGENET_MEAN, IMAGENET_STD, POSE_INPUT_SIZE
+from sharp_ref.action_transformer import Hand3DActionTransformer
+from sharp_ref.effhandegonet3d import EffHandEgoNet3D
+from sharp_ref.geometry import lift, soft_argmax, to_pixels
+from sharp_ref.masking import mask_from_depth
+
+
+class PoseStage(nn.Module):
+    """(image, depth, K, image_size, threshold) -> (heatmaps, handedness, z, uv, xyz).
+
+    image (B,3,512,512) RGB in [0,1] is masked by the depth rule, ImageNet-normalised, run through the
+    pose net; uv comes from soft-argmax of exactly the output heatmaps scaled by (W,H), xyz from lifting
+    uv with exactly the output z and K.
+    """
+
+    def __init__(self, net: EffHandEgoNet3D) -> None:
+        super().__init__()
+        self.net = net
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1), persistent=False)
+
+    def forward(
+        self, image: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_size: torch.Tensor,
+        threshold: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        keep = mask_from_depth(depth, (POSE_INPUT_SIZE, POSE_INPUT_SIZE), threshold)
+        x = (image * keep - self.mean) / self.std
+        heatmaps, left, right, z = self.net(x)
+        handedness = torch.stack([left, right], dim=1)
+        uv = to_pixels(soft_argmax(heatmaps), image_size)
+        xyz = lift(uv, z, K)
+        return heatmaps, handedness, z, uv, xyz
+
+
+class ActionStage(nn.Module):
+    """(frames (B,20,135)) -> (logits (B,36),)."""
+
+    def __init__(self, net: Hand3DActionTransformer) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor]:
+        return (self.net(frames),)
