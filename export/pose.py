@@ -10,8 +10,8 @@ from runtime.contract import POSE
 from sharp_ref.effhandegonet3d import build_effhandegonet3d
 from sharp_ref.stages import PoseStage
 
-# fp32 noise bounds (sharp_models.md section 6); uv in pixels at 1280x720.
-TOLERANCES = {"heatmaps": 1e-5, "handedness": 1e-4, "z": 1e-3, "uv": 2e-3, "xyz": 5e-3}
+# fp32 noise bounds (sharp_models.md section 6): (atol, rtol); uv in pixels, z and xyz in mm.
+TOLERANCES = {"heatmaps": 1e-5, "handedness": (1e-5, 1e-5), "z": (1e-4, 1e-5), "uv": 2e-3, "xyz": (1e-4, 1e-5)}
 
 
 def build(args: argparse.Namespace) -> list[ExportStage]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from runtime.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE_INPUT_SIZE
 
@@ -10,7 +11,9 @@ from runtime.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE
 def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: int = 0) -> tuple[torch.Tensor, ...]:
     """Image, a depth map with a near blob (so the mask is neither empty nor full), H2O K, size, threshold."""
     g = torch.Generator().manual_seed(seed)
-    image = torch.rand(batch, 3, POSE_INPUT_SIZE, POSE_INPUT_SIZE, generator=g)
+    size = (POSE_INPUT_SIZE, POSE_INPUT_SIZE)
+    smooth = F.interpolate(torch.rand(batch, 3, 8, 8, generator=g), size=size, mode="bilinear", align_corners=False)
+    image = (smooth + 0.2 * torch.rand(batch, 3, *size, generator=g)).clamp(0, 1)  # image-like, not white noise
     h, w = depth_hw
     yy, xx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
     blob = torch.exp(-((xx - 0.2) ** 2 + (yy - 0.3) ** 2) / 0.3)

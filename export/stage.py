@@ -17,13 +17,14 @@ class ExportStage:
 
     `module.forward` takes the contract's inputs in order and returns its outputs in order. `reference`
     is the oracle the ONNX graph is checked against after writing (by default the module itself in
-    eager mode); `tolerances` maps output name -> max absolute difference allowed.
+    eager mode); `tolerances` maps output name -> atol, or (atol, rtol) for outputs whose scale varies:
+    each element must meet |onnx - torch| <= atol + rtol * |torch|.
     """
 
     contract: StageContract
     module: nn.Module
     example_inputs: tuple[torch.Tensor, ...]
-    tolerances: dict[str, float]
+    tolerances: dict[str, float | tuple[float, float]]
     weights: str  # sha256 of the checkpoint file(s), or "untrained"
     source: str  # human-readable: which files, or "deterministic initialisation"
     check_inputs: tuple[torch.Tensor, ...] | None = None  # parity sample; defaults to example_inputs

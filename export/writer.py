@@ -167,8 +167,20 @@ def run_onnx(data: bytes | str | Path, inputs: dict[str, np.ndarray]) -> dict[st
     return dict(zip(names, sess.run(names, inputs)))
 
 
-def parity(model_bytes: bytes, stage: ExportStage) -> dict[str, float]:
-    """Run the written graph in onnxruntime and the oracle in torch on the same sample; max abs diff."""
+def within(got: np.ndarray, ref: np.ndarray, tol: float | tuple[float, float]) -> tuple[float, bool]:
+    """Max |got - ref| and whether every element meets |d| <= atol + rtol*|ref| (tol = atol or (atol, rtol))."""
+    atol, rtol = (tol, 0.0) if isinstance(tol, (int, float)) else tol
+    d = np.abs(got.astype(np.float64) - ref.astype(np.float64))
+    if not d.size:
+        return 0.0, True
+    return float(d.max()), bool(np.all(d <= atol + rtol * np.abs(ref.astype(np.float64))))
+
+
+def parity(model_bytes: bytes, stage: ExportStage) -> tuple[dict[str, float], list[str]]:
+    """Run the written graph in onnxruntime and the oracle in torch on the same sample.
+
+    Returns the max abs difference per output and the outputs beyond tolerance.
+    """
     c = stage.contract
     sample = stage.check_inputs or stage.example_inputs
     ref_fn = stage.reference or stage.module
@@ -177,13 +189,16 @@ def parity(model_bytes: bytes, stage: ExportStage) -> dict[str, float]:
     ref = ref if isinstance(ref, (tuple, list)) else (ref,)
     got = run_onnx(model_bytes, {t.name: x.numpy() for t, x in zip(c.inputs, sample)})
     diffs: dict[str, float] = {}
+    bad: list[str] = []
     for t, r in zip(c.outputs, ref):
         g = got[t.name]
         r = r.detach().cpu().numpy()
         if g.shape != r.shape:
             raise ExportError(f"{c.stage}: output {t.name} has shape {g.shape} in ONNX, {r.shape} in torch")
-        diffs[t.name] = float(np.max(np.abs(g.astype(np.float64) - r.astype(np.float64)))) if r.size else 0.0
-    return diffs
+        diffs[t.name], ok = within(g, r, stage.tolerances.get(t.name, 0.0))
+        if not ok:
+            bad.append(t.name)
+    return diffs, bad
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -193,6 +208,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -220,12 +238,11 @@ def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResul
     if names[: len(c.inputs)] != [t.name for t in c.inputs]:
         raise ExportError(f"{c.stage}: graph inputs {names} do not match the contract")
     data = model.SerializeToString()
-    diffs = parity(data, stage)
-    bad = {k: v for k, v in diffs.items() if v > stage.tolerances.get(k, 0.0)}
+    diffs, bad = parity(data, stage)
     if bad:
         raise ExportError(
             f"{c.stage}: ONNX output differs from the torch reference beyond tolerance: "
-            + ", ".join(f"{k} {v:.3g} > {stage.tolerances.get(k, 0.0):.3g}" for k, v in bad.items())
+            + ", ".join(f"{k} max |diff| {diffs[k]:.3g} (tolerance {stage.tolerances.get(k, 0.0)})" for k in bad)
         )
     path = Path(out_dir) / stage.file_name
     atomic_write_bytes(path, data)

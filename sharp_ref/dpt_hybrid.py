@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from runtime.facts import DEPTH_INPUT_SIZE, DEPTH_MEAN, DEPTH_STD
+from sharp_ref.dpt_loading import load_dpt_hybrid_weights
 
 # Architecture values of the Intel/dpt-hybrid-midas config (facts in the project's dpt_hybrid notes).
 HIDDEN = 768
@@ -459,12 +460,16 @@ def fold_weight_standardisation(model: nn.Module) -> int:
 
 
 def init_dpt_hybrid(model: DPTHybrid, seed: int = INIT_SEED) -> None:
-    """Deterministic stand-in for real weights: N(0, 0.02) weights, zero biases, unit norms.
+    """Deterministic stand-in for real weights, chosen so an untrained depth map has real spread.
 
-    The head's last bias is set to 1 so the final ReLU keeps a spread-out, non-zero map; otherwise about
-    half of an untrained map would be clamped to zero and parity checks would see little.
+    ViT, Linear and BiT weights N(0, 0.02) (BiT's scale is irrelevant under weight standardisation),
+    the neck and head convs LeCun-normal N(0, 1/fan_in) so the signal neither dies nor explodes on the
+    way to the head, biases 0, norm scales 1. The head's last bias is 1 so the final ReLU clamps few
+    pixels: the untrained map is then roughly 0..6 with a standard deviation near 1.
     """
     g = torch.Generator().manual_seed(seed)
+    lecun = {f"{name}.weight" for name, m in model.named_modules()
+             if isinstance(m, nn.Conv2d) and not isinstance(m, StdConv2dSame) and not name.startswith("dpt.")}
     with torch.no_grad():
         for name, p in model.named_parameters():
             if name.endswith("bias"):
@@ -472,7 +477,8 @@ def init_dpt_hybrid(model: DPTHybrid, seed: int = INIT_SEED) -> None:
             elif p.ndim == 1:  # GroupNorm / LayerNorm scale
                 p.fill_(1.0)
             else:
-                p.copy_(torch.randn(p.shape, generator=g) * INIT_STD)
+                std = math.sqrt(1.0 / p[0].numel()) if name in lecun else INIT_STD
+                p.copy_(torch.randn(p.shape, generator=g) * std)
         model.head.head[4].bias.fill_(1.0)
 
 
@@ -483,8 +489,6 @@ def build_dpt_hybrid(weights: str | Path | None = None) -> tuple[DPTHybrid, str]
     weights file in the HF layout, or the original MiDaS/DPT release file (`dpt_hybrid_384.pt`,
     `dpt_hybrid-midas-501f0c75.pt`); see `sharp_ref.dpt_loading`.
     """
-    from sharp_ref.dpt_loading import load_dpt_hybrid_weights
-
     model = DPTHybrid()
     init_dpt_hybrid(model)
     tag = "untrained"

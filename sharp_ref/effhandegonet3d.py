@@ -11,10 +11,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import HEATMAP_SIZE, JOINTS_PER_HAND
+from runtime.facts import IMAGENET_MEAN, IMAGENET_STD, JOINTS_PER_HAND
 from sharp_ref.checkpoints import CheckpointError, load_into, read_state_dict, sha256_file
+from sharp_ref.untrained import calibrate_batchnorm
 from sharp_ref.efficientnet_v2 import HEAD_CH, efficientnet_v2_s_features, init_efficientnet
 
 UPSAMPLE_CH = 256
@@ -106,12 +108,55 @@ def build_effhandegonet3d(
     model = EffHandEgoNet3D()
     init_efficientnet(model.backbone)
     tag = "untrained"
+    if weights is None:
+        init_untrained(model)
     if weights is not None:
         load_into(model, read_state_dict(weights), str(weights))
         tag = sha256_file(weights)
     elif backbone_weights is not None:
         load_backbone(model, backbone_weights)
     return model.eval(), tag
+
+
+RESIDUAL_GAMMA = 0.1
+UNTRAINED_Z_MM = 450.0  # a typical egocentric hand distance, so untrained outputs have real-world scale
+
+
+def calibration_batch(n: int = 6) -> torch.Tensor:
+    """Seeded, image-like normalised inputs: smooth colour fields plus texture, a blanked (masked) region."""
+    g = torch.Generator().manual_seed(INIT_SEED)
+    rgb = F.interpolate(torch.rand(n, 3, 8, 8, generator=g), size=(512, 512), mode="bilinear", align_corners=False)
+    rgb = (rgb + torch.linspace(0.0, 0.5, n).reshape(n, 1, 1, 1) * torch.rand(n, 3, 512, 512, generator=g)).clamp(0, 1)
+    field = F.interpolate(torch.rand(n, 1, 4, 4, generator=g), size=(512, 512), mode="bilinear")
+    keep = field > torch.linspace(0.0, 0.9, n).reshape(n, 1, 1, 1)  # from unmasked to mostly blanked
+    mean = torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1)
+    return (rgb * keep - mean) / std
+
+
+@torch.no_grad()
+def init_untrained(model: EffHandEgoNet3D) -> None:
+    """Residual branches damped (BN gamma 0.1), BN statistics from a seeded image-like batch, then heads
+    rescaled on that batch so
+    z is about 450 +- 20 mm and logits about +-2 on typical features.
+
+    Only makes untrained exports numerically meaningful for parity checks; they stay untrained.
+    """
+    x = calibration_batch()
+    for block in model.backbone.modules():
+        if getattr(block, "use_res", False):  # damp residual branches: stable on any input, not only x
+            block.block[-1][1].weight.fill_(RESIDUAL_GAMMA)
+    calibrate_batchnorm(model, (x,))
+    flat = torch.flatten(model.pool(model.backbone(x)), 1)
+    rms = flat.pow(2).mean().sqrt().clamp_min(1e-12)
+    g = torch.Generator().manual_seed(INIT_SEED + 1)
+    for heads, mean, spread in (((model.z_estimation_l, model.z_estimation_r), UNTRAINED_Z_MM, 20.0),
+                                ((model.left_hand, model.right_hand), 0.0, 2.0)):
+        for head in heads:
+            # sum of 81920 terms w_i f_i has std sigma * rms * sqrt(81920) = spread for typical features
+            sigma = spread / (rms * head.in_features**0.5)
+            head.weight.copy_(torch.randn(head.weight.shape, generator=g) * sigma)
+            head.bias.fill_(mean)
 
 
 def load_backbone(model: EffHandEgoNet3D, path: str | Path) -> None:

@@ -1,0 +1,83 @@
+"""The `depth` stage: DPT-Hybrid on RGB in [0,1] at 384x384 -> relative inverse depth (B,384,384).
+
+The exported copy has its weight standardisation folded into plain conv weights, so the graph holds
+ordinary Convs (no training-mode BatchNormalization on constant weights, which some runtimes and
+converters refuse). The parity oracle is the unfolded reference, so the check covers the folding too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+
+import torch
+
+from export.stage import ExportStage
+from runtime.contract import DEPTH
+from runtime.facts import DEPTH_INPUT_SIZE
+from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid, fold_weight_standardisation
+
+SAMPLE_SEED = 0
+TRACE_BATCH = 1
+CHECK_BATCH = 2  # checked at another batch than traced: proves the batch axis is really dynamic
+ABS_TOLERANCE = 1e-3  # fp32 noise on an untrained map of range ~0..6 (ORT vs torch ~3e-4)
+REL_TOLERANCE = 1e-4  # of the map's maximum, for real weights whose values run into the hundreds
+
+
+def sample_images(batch: int, seed: int = SAMPLE_SEED) -> torch.Tensor:
+    """Deterministic RGB in [0,1]: smooth gradients plus noise, so every layer sees structure."""
+    g = torch.Generator().manual_seed(seed + batch)
+    n = DEPTH_INPUT_SIZE
+    ramp = torch.linspace(0, 1, n)
+    base = torch.stack([ramp.view(1, n).expand(n, n), ramp.view(n, 1).expand(n, n), torch.full((n, n), 0.5)])
+    noise = torch.rand(batch, 3, n, n, generator=g)
+    return (0.5 * base + 0.5 * noise).clamp(0, 1)
+
+
+class PrecomputedReference:
+    """The oracle's answer on the check sample, computed once (a full-size forward is costly on CPU)."""
+
+    def __init__(self, module: torch.nn.Module, inputs: tuple[torch.Tensor, ...]) -> None:
+        self.module = module
+        self.inputs = inputs
+        with torch.no_grad():
+            self.outputs = module(*inputs)
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if len(inputs) == len(self.inputs) and all(a is b for a, b in zip(inputs, self.inputs)):
+            return self.outputs
+        with torch.no_grad():
+            return self.module(*inputs)
+
+
+def depth_tolerance(reference_depth: torch.Tensor) -> float:
+    """Allowed max |ONNX - torch|: 1e-3 absolute, or 1e-4 of the map's maximum when that is larger."""
+    return max(ABS_TOLERANCE, REL_TOLERANCE * float(reference_depth.abs().max()))
+
+
+def build(args: argparse.Namespace) -> list[ExportStage]:
+    """One ExportStage for depth.onnx; untrained (seeded init) when args.depth_weights is None."""
+    weights = getattr(args, "depth_weights", None)
+    model, tag = build_dpt_hybrid(weights)
+    reference = DepthStage(model).eval()
+    exported = DepthStage(copy.deepcopy(model)).eval()
+    folded = fold_weight_standardisation(exported)
+    check = (sample_images(CHECK_BATCH),)
+    oracle = PrecomputedReference(reference, check)
+    return [
+        ExportStage(
+            contract=DEPTH,
+            module=exported,
+            example_inputs=(sample_images(TRACE_BATCH),),
+            check_inputs=check,
+            tolerances={"depth": depth_tolerance(oracle.outputs)},
+            weights=tag,
+            source=f"DPT-Hybrid from {weights}" if weights is not None else "deterministic initialisation",
+            reference=oracle,
+            extra_facts={
+                "architecture": "DPT-Hybrid (MiDaS v3.0), Hugging Face Intel/dpt-hybrid-midas layout",
+                "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
+                "weight_standardisation": f"folded into {folded} conv weights before export",
+            },
+        )
+    ]
