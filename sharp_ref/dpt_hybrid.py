@@ -490,8 +490,8 @@ def build_dpt_hybrid(weights: str | Path | None = None) -> tuple[DPTHybrid, str]
     `dpt_hybrid-midas-501f0c75.pt`); see `sharp_ref.dpt_loading`.
     """
     model = DPTHybrid()
-    init_dpt_hybrid(model)
-    tag = "untrained"
-    if weights is not None:
-        tag = load_dpt_hybrid_weights(model, weights)
+    if weights is None:
+        init_dpt_hybrid(model)
+        return model.eval(), "untrained"
+    tag = load_dpt_hybrid_weights(model, weights)  # strict: every parameter comes from the file
     return model.eval(), tag

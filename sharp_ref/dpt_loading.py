@@ -3,7 +3,8 @@
 Accepted:
 - a Hugging Face model folder (`Intel/dpt-hybrid-midas` snapshot): `config.json` plus `model.safetensors`
   or `pytorch_model.bin` (or their sharded `*.index.json` forms). The config is checked to describe
-  DPT-Hybrid before any weights are read;
+  DPT-Hybrid before any weights are read. A hub cache root (`models--Intel--dpt-hybrid-midas`) with a
+  single snapshot is accepted too;
 - a single weights file in the HF layout (`.safetensors`, `.bin`, `.pt`, `.pth`);
 - the original MiDaS/DPT release (`dpt_hybrid_384.pt`, `dpt_hybrid-midas-501f0c75.pt`): timm/MiDaS key
   names, translated by `midas_to_hf` (the fused `attn.qkv` is split into query/key/value).
@@ -88,13 +89,16 @@ def midas_to_hf(sd: Mapping[str, torch.Tensor], source: str = "checkpoint") -> d
 
 
 def checkpoint_layout(sd: Mapping[str, torch.Tensor]) -> str:
-    """'hf', 'midas', or 'unknown', from the key prefixes (a 'module.' wrapper is ignored)."""
+    """'hf', 'midas', 'mixed' or 'unknown', from the key prefixes (a 'module.' wrapper is ignored).
+
+    Only the family is decided here; stray keys inside a family are named by the strict load.
+    """
     keys = [k[len("module."):] if k.startswith("module.") else k for k in sd]
-    if keys and all(k.startswith(HF_PREFIXES) for k in keys):
-        return "hf"
-    if keys and all(k.startswith(MIDAS_PREFIXES) for k in keys):
-        return "midas"
-    return "unknown"
+    hf = any(k.startswith(HF_PREFIXES) for k in keys)
+    midas = any(k.startswith(MIDAS_PREFIXES) for k in keys)
+    if hf and midas:
+        return "mixed"
+    return "hf" if hf else "midas" if midas else "unknown"
 
 
 def to_hf_layout(sd: Mapping[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
@@ -105,10 +109,15 @@ def to_hf_layout(sd: Mapping[str, torch.Tensor], source: str) -> dict[str, torch
         return dict(sd)
     if layout == "midas":
         return midas_to_hf(sd, source)
+    if layout == "mixed":
+        raise CheckpointError(
+            f"{source}: mixes Hugging Face ({'/'.join(HF_PREFIXES)}) and original MiDaS "
+            f"({'/'.join(MIDAS_PREFIXES)}) key names; expected one or the other"
+        )
     sample = ", ".join(list(sd)[:3])
     raise CheckpointError(
-        f"{source}: not a DPT-Hybrid checkpoint: keys start neither with {'/'.join(HF_PREFIXES)} (Hugging Face "
-        f"DPTForDepthEstimation) nor with {'/'.join(MIDAS_PREFIXES)} (original MiDaS/DPT); first keys: {sample}"
+        f"{source}: not a DPT-Hybrid checkpoint: no key starts with {'/'.join(HF_PREFIXES)} (Hugging Face "
+        f"DPTForDepthEstimation) or {'/'.join(MIDAS_PREFIXES)} (original MiDaS/DPT); first keys: {sample}"
     )
 
 
@@ -244,10 +253,27 @@ def read_hf_folder(folder: Path) -> tuple[dict[str, torch.Tensor], str, str]:
     raise CheckpointError(f"{folder}: has config.json but none of {', '.join(HF_WEIGHT_FILES)}")
 
 
+def resolve_hub_cache(folder: Path) -> Path:
+    """A hub cache root (`models--Intel--dpt-hybrid-midas`, holding `snapshots/<rev>/`) -> its one snapshot."""
+    snapshots = folder / "snapshots"
+    if (folder / "config.json").exists() or not snapshots.is_dir():
+        return folder
+    revisions = sorted(p for p in snapshots.iterdir() if (p / "config.json").is_file())
+    if len(revisions) == 1:
+        return revisions[0]
+    if not revisions:
+        raise CheckpointError(f"{folder}: a hub cache folder with no complete snapshot under snapshots/")
+    raise CheckpointError(
+        f"{folder}: holds {len(revisions)} snapshots ({', '.join(p.name[:12] for p in revisions)}); "
+        "pass the one to use, snapshots/<revision>"
+    )
+
+
 def read_dpt_hybrid_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], str, str]:
     """A folder or file -> (state dict in HF layout, sha256 of the weights, description of the source)."""
     path = Path(path)
     if path.is_dir():
+        path = resolve_hub_cache(path)
         sd, digest, source = read_hf_folder(path)
     elif path.is_file():
         sd = read_safetensors(path) if path.suffix == ".safetensors" else read_state_dict(path)

@@ -481,32 +481,66 @@ def build_yolov7(variant: str = "yolov7-tiny", nc: int = 8, form: str = "deploy"
     return model.eval()
 
 
-@torch.no_grad()
-def init_untrained(model: YOLOv7, seed: int = 0, logit_std: float = 2.0, bn_scale: float = 0.5,
-                   calibration_size: int = 640) -> None:
-    """Deterministic weights whose outputs depend on the image and are not chaotic.
-
-    PyTorch's default conv init (seeded); BN scales halved and BN running stats calibrated by one
-    train-mode pass with momentum 1 on seeded noise, so no layer saturates or ignores its input; the
-    head convs rescaled so raw logits have std `logit_std` (saturated logits would turn rounding noise
-    into pixels); then the official bias priors, so scores look like a detector's (few boxes pass).
-    """
-    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
-    for bn in bns:
-        bn.weight.fill_(bn_scale)
-        bn.momentum = 1.0
+def calibration_images(size: int, seed: int = 0) -> torch.Tensor:
+    """A small seeded batch spanning what a detector sees: pixel noise, smooth blobs, flat grey (the
+    letterbox pad) and a hard-edged two-tone frame."""
     g = torch.Generator().manual_seed(seed)
-    sample = torch.rand(1, 3, calibration_size, calibration_size, generator=g)
-    model.train()
-    model(sample)
-    model.eval()
-    for bn in bns:
-        bn.momentum = BN_MOMENTUM
-        bn.num_batches_tracked.zero_()
+    noise = torch.rand(1, 3, size, size, generator=g)
+    smooth = torch.zeros(1, 3, size, size)
+    for cell in (8, 32, 128):
+        n = max(size // cell, 1)
+        smooth += F.interpolate(torch.rand(1, 3, n, n, generator=g), size=(size, size), mode="bilinear",
+                                align_corners=False)
+    smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
+    grey = torch.full((1, 3, size, size), 114 / 255)
+    edges = torch.zeros(1, 3, size, size)
+    edges[..., : size // 3, :] = 1.0
+    edges[..., :, size // 2 :] = 0.6
+    return torch.cat((noise, smooth, grey, edges))
+
+
+@torch.no_grad()
+def init_untrained(model: YOLOv7, seed: int = 0, logit_std: float = 2.0, gain: float = 0.9) -> None:
+    """Deterministic weights whose outputs depend on the image without amplifying rounding noise.
+
+    Random nets with BN stats fitted to one input are chaotic: a new image moves the logits far and
+    fp32 noise becomes pixels. So every conv feeding a BN gets He-normal weights times `gain` < 1
+    (slightly contractive), each BN gets random but near-identity statistics (var in [0.5, 2], scale
+    in [0.8, 1.2]: folding them is still exercised), the head convs are rescaled so raw logits have
+    std `logit_std` on `calibration_images`, and the official bias priors go on top.
+    """
+    g = torch.Generator().manual_seed(seed)
+
+    def uniform(n: int, lo: float, hi: float) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(n, generator=g)
+
+    def he(conv: nn.Conv2d, scale: float) -> None:
+        fan_in = conv.weight[0].numel()
+        conv.weight.copy_(torch.randn(conv.weight.shape, generator=g) * (scale * math.sqrt(2.0 / fan_in)))
+
+    def near_identity(bn: nn.BatchNorm2d) -> None:
+        n = bn.num_features
+        bn.running_var.copy_(uniform(n, 0.5, 2.0))
+        bn.running_mean.copy_(0.1 * torch.randn(n, generator=g))
+        sd = torch.sqrt(bn.running_var + bn.eps)
+        bn.weight.copy_(sd * uniform(n, 0.8, 1.2))
+        bn.bias.copy_(bn.weight * bn.running_mean / sd + 0.05 * torch.randn(n, generator=g))
+
+    for m in model.modules():
+        if isinstance(m, Conv):
+            he(m.conv, gain)
+            near_identity(m.bn)
+        elif isinstance(m, RepConv):
+            for branch in (m.rbr_dense, m.rbr_1x1):
+                he(branch[0], gain / math.sqrt(2.0))
+                near_identity(branch[1])
     head = model.head
+    for conv in head.m:
+        nn.init.zeros_(conv.bias)
     raw: list[torch.Tensor] = []
     hooks = [conv.register_forward_hook(lambda _m, _i, out: raw.append(out)) for conv in head.m]
-    model(sample)
+    model.eval()
+    model(calibration_images(256, seed))
     for h in hooks:
         h.remove()
     for conv, out in zip(head.m, raw):

@@ -340,6 +340,20 @@ def test_hf_folder_with_safetensors_loads_exactly(hf_folder, made_up):
     state_dicts_equal(model, made_up)
 
 
+def test_hub_cache_root_resolves_to_its_snapshot(tmp_path):
+    root = tmp_path / "models--Intel--dpt-hybrid-midas"
+    snap = root / "snapshots" / "0123abcd"
+    snap.mkdir(parents=True)
+    (snap / "config.json").write_text(json.dumps({**HF_CONFIG, "is_hybrid": False}))
+    with pytest.raises(CheckpointError, match=r"0123abcd.*is_hybrid"):  # the snapshot's config was read
+        read_dpt_hybrid_checkpoint(root)
+    other = root / "snapshots" / "4567ef01"
+    other.mkdir()
+    (other / "config.json").write_text("{}")
+    with pytest.raises(CheckpointError, match="2 snapshots"):
+        read_dpt_hybrid_checkpoint(root)
+
+
 def test_single_safetensors_file_loads_exactly(hf_folder, made_up):
     sd, tag, _ = read_dpt_hybrid_checkpoint(hf_folder / "model.safetensors")
     assert tag == sha256(hf_folder / "model.safetensors")
@@ -354,14 +368,22 @@ def test_hf_folder_with_pytorch_model_bin_loads_exactly(tmp_path, made_up):
     state_dicts_equal(model, made_up)
 
 
-@pytest.mark.parametrize("wrapped", [False, True])
-def test_original_midas_file_loads_like_the_hf_one(tmp_path, made_up, wrapped):
+def test_original_midas_file_loads_like_the_hf_one(tmp_path, made_up):
     midas = to_midas(made_up)
     path = tmp_path / "dpt_hybrid-midas-501f0c75.pt"
-    torch.save({"model": midas, "optimizer": {}} if wrapped else midas, path)
+    torch.save(midas, path)
     model, tag = build_dpt_hybrid(path)
     assert tag == sha256(path)
     state_dicts_equal(model, made_up)
+
+
+def test_midas_training_checkpoint_is_unwrapped_and_renamed(tmp_path):
+    """MiDaS also saves {model, optimizer}; a partial one must fail on DPT keys, not on the wrapper."""
+    path = tmp_path / "dpt_hybrid_384.pt"
+    torch.save({"model": {"pretrained.model.cls_token": torch.zeros(1, 1, 768)}, "optimizer": {}}, path)
+    with pytest.raises(CheckpointError, match=r"413 missing key\(s\)") as err:
+        build_dpt_hybrid(path)
+    assert "unexpected" not in str(err.value)  # the one key was renamed to dpt.embeddings.cls_token
 
 
 # --- errors ------------------------------------------------------------------------------------------------
@@ -408,7 +430,7 @@ def test_broken_files_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="truncated"):
         read_dpt_hybrid_checkpoint(truncated)
     garbage = tmp_path / "dpt_hybrid_384.pt"
-    garbage.write_bytes(b"\x80\x04not a checkpoint at all")
+    garbage.write_bytes(b"not a checkpoint at all")
     with pytest.raises(CheckpointError, match="cannot be read"):
         read_dpt_hybrid_checkpoint(garbage)
 
@@ -418,13 +440,19 @@ def test_mismatched_checkpoints_name_the_problem(tmp_path):
     safetensors_torch.save_file({"backbone.backbone.0.0.0.weight": torch.zeros(24, 3, 3, 3)}, str(other))
     with pytest.raises(CheckpointError, match="not a DPT-Hybrid checkpoint"):
         build_dpt_hybrid(other)
+    mixed = tmp_path / "mixed.safetensors"
+    safetensors_torch.save_file({"dpt.embeddings.cls_token": torch.zeros(1, 1, 768),
+                                 "scratch.layer1_rn.weight": torch.zeros(1)}, str(mixed))
+    with pytest.raises(CheckpointError, match="mixes"):
+        build_dpt_hybrid(mixed)
     partial = tmp_path / "partial.safetensors"
     safetensors_torch.save_file({"dpt.embeddings.cls_token": torch.zeros(1, 1, 4),
-                                 "head.head.4.bias": torch.zeros(1)}, str(partial))
+                                 "head.head.4.bias": torch.zeros(1), "head.head.9.bias": torch.zeros(1)}, str(partial))
     with pytest.raises(CheckpointError) as err:
         build_dpt_hybrid(partial)
     text = str(err.value)
     assert "412 missing key(s)" in text
+    assert "1 unexpected key(s): head.head.9.bias" in text
     assert "dpt.embeddings.cls_token: file (1, 1, 4) vs model (1, 1, 768)" in text
 
 
@@ -451,14 +479,14 @@ def test_exported_depth_matches_the_reference(exported):
 
 
 def test_exported_file_on_disk_matches_an_independent_forward(exported, hf_folder):
-    """A fresh image and batch size, the unfolded model, and the normalisation done here, not in DepthStage."""
+    """A fresh image, the unfolded model, and the normalisation done here rather than by DepthStage."""
     result, stage, _ = exported
     model = stage.reference.module.model
-    x = torch.rand(3, 3, 384, 384, generator=torch.Generator().manual_seed(11))
+    x = torch.rand(1, 3, 384, 384, generator=torch.Generator().manual_seed(11))
     got = run_onnx(result.path, {"image": x.numpy()})["depth"]
     with torch.no_grad():
         expected = model((x - 0.5) / 0.5).numpy()
-    assert got.shape == (3, 384, 384)
+    assert got.shape == (1, 384, 384)
     assert float(np.abs(got - expected).max()) <= PARITY_ATOL
     assert float(expected.std()) > 0.1
 

@@ -1,0 +1,149 @@
+"""`sharp-run`: hands, object and action from a video, a frame folder or a camera, with onnxruntime only.
+
+Everything a user can get wrong (input, camera file, models folder, provider, output folder, segments)
+is checked before any output is opened, and reported as one line on stderr with a non-zero exit.
+Outputs appear under their final names only when the run completes (see `runtime.outputs`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+from pathlib import Path
+
+EXIT_ERROR = 1
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    """Options that contradict each other or are out of range."""
+
+
+class Interrupted(Exception):
+    """SIGINT/SIGTERM during a run: outputs are discarded, the exit is non-zero."""
+
+
+def parser() -> argparse.ArgumentParser:
+    from runtime.windows import DEFAULT_STRIDE, DEFAULT_WINDOW
+
+    p = argparse.ArgumentParser(
+        prog="sharp-run",
+        description="Run SHARP (3D hands, object, action) on a video, a folder of frames or a camera with "
+        "onnxruntime. Writes frames.jsonl, actions.jsonl, summary.json (and annotated.mp4 with --render).",
+    )
+    p.add_argument("input", help="video file, folder of frames (e.g. an H2O cam4/rgb folder), or a camera index")
+    p.add_argument("--intrinsics", required=True, type=Path, help="cam.json of the camera (see sharp-calib)")
+    p.add_argument("--models", type=Path, default=Path("models"), help="folder written by sharp-export (default: models)")
+    p.add_argument("--out", type=Path, default=Path("sharp_out"), help="output folder (default: sharp_out)")
+    p.add_argument("--provider", default="cpu", help="cpu, cuda or tensorrt (never falls back; default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="intra-op threads (default: the CPUs this process may use, from affinity and cgroup)")
+    p.add_argument("--render", action="store_true", help="also write annotated.mp4")
+    p.add_argument("--segments", type=Path, default=None,
+                   help="classify these frame ranges instead of sliding windows: an H2O action list "
+                   "(id path [action_label] start_act end_act start_frame end_frame) or a start,end CSV (inclusive)")
+    p.add_argument("--window", type=int, default=DEFAULT_WINDOW, help=f"sliding window in frames (default {DEFAULT_WINDOW})")
+    p.add_argument("--stride", type=int, default=DEFAULT_STRIDE, help=f"sliding stride in frames (default {DEFAULT_STRIDE})")
+    p.add_argument("--fused", action="store_true", help="use the fused frame.onnx (depth + mask + pose in one graph)")
+    p.add_argument("--no-depth", action="store_true",
+                   help="run without a depth stage: the pose net sees the unmasked frame (the authors' t = 0)")
+    p.add_argument("--threshold", type=float, default=None, help="masking threshold (default: the pose file's)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate for timestamps of a frame folder (default 30)")
+    p.add_argument("--force-aspect", action="store_true",
+                   help="scale intrinsics per axis when the frames' aspect ratio differs from the calibration's")
+    progress = p.add_mutually_exclusive_group()
+    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
+                          help="show the progress bar (default: when stderr is a terminal)")
+    progress.add_argument("--no-progress", dest="progress", action="store_false")
+    return p
+
+
+def _raise_interrupted(signum, _frame) -> None:
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.intrinsics import Intrinsics
+    from runtime.outputs import OutputSet, prepare_output_dir
+    from runtime.pipeline import Camera, Pipeline, RunConfig, load_models
+    from runtime.session import provider_list
+    from runtime.sources import open_source
+    from runtime.windows import SlidingWindows, parse_segments
+
+    # Cheap checks first, so a typo costs nothing.
+    provider_list(args.provider)
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {args.threads}")
+    if args.fused and args.no_depth:
+        raise UsageError("--fused and --no-depth exclude each other (the fused graph always masks)")
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
+        raise UsageError(f"--threshold must be in [0, 1], got {args.threshold}")
+    intrinsics = Intrinsics.from_json(args.intrinsics)
+    segments = parse_segments(args.segments, args.input) if args.segments is not None else None
+    if segments is None:
+        SlidingWindows(args.window, args.stride)  # validates
+    models = load_models(args.models, args.provider, args.threads, fused=args.fused, no_depth=args.no_depth,
+                         threshold=args.threshold)
+    source = open_source(args.input, args.fps)
+    camera = Camera(intrinsics, force_aspect=args.force_aspect)
+    first = getattr(source, "frame_size", None)
+    if first is not None:
+        camera.at(*first)  # an aspect mismatch is refused before anything is written
+    out_dir = prepare_output_dir(args.out)
+    config = RunConfig(models_dir=args.models, out_dir=out_dir, provider=args.provider, threads=args.threads,
+                       fused=args.fused, no_depth=args.no_depth, render=args.render, window=args.window,
+                       stride=args.stride, segments=segments, threshold=args.threshold,
+                       force_aspect=args.force_aspect,
+                       progress=sys.stderr.isatty() if args.progress is None else args.progress)
+    outputs = OutputSet(out_dir)
+    try:
+        summary = Pipeline(models, camera, config).run(source, outputs)
+        written = outputs.commit()
+    except BaseException:
+        outputs.discard()
+        raise
+    untrained = " (UNTRAINED models: outputs are meaningless)" if summary["untrained"] else ""
+    print(f"sharp-run: {summary['frames']} frames, {summary['actions']} actions, "
+          f"{summary['frames_per_second']:.2f} fps; wrote {', '.join(p.name for p in written)} to {out_dir}{untrained}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    from calib.intrinsics import IntrinsicsError
+    from runtime.outputs import OutputError
+    from runtime.session import RuntimeModelError
+    from runtime.sources import SourceError
+    from runtime.windows import SegmentsError
+
+    expected = (UsageError, IntrinsicsError, OutputError, RuntimeModelError, SourceError, SegmentsError)
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, _raise_interrupted)
+    try:
+        return run(args)
+    except expected as e:
+        print(f"sharp-run: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except (Interrupted, KeyboardInterrupt):
+        print("sharp-run: interrupted; no output written under the final names", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except OSError as e:
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"sharp-run: error: {e.strerror or e}{where}", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as e:
+        if os.environ.get("SHARP_DEBUG"):
+            raise
+        print(f"sharp-run: internal error: {type(e).__name__}: {e} (set SHARP_DEBUG=1 for a traceback)",
+              file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

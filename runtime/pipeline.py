@@ -1,0 +1,364 @@
+"""The streaming pipeline: per frame depth -> masked pose -> 3D hands and the object, per window the action.
+
+Frames flow through one at a time and are dropped after use; the only state that grows with time is
+bounded: the 135-number frame vectors of frames a pending window still needs (at most one window's
+worth), and fixed-size latency statistics. So memory stays flat on arbitrarily long inputs.
+"""
+
+from __future__ import annotations
+
+import platform
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from calib.intrinsics import Intrinsics
+from runtime.facts import FRAME_VECTOR_LAYOUT, HANDS, JOINTS_PER_HAND
+from runtime.frame_vector import frame_vector, sample_indices
+from runtime.models import (
+    ActionModel, ActionResult, DepthModel, DetectedObject, DetectorModel, FusedFrameModel, Hands, PoseModel,
+    no_depth,
+)
+from runtime.outputs import ACTIONS_NAME, FRAMES_NAME, SUMMARY_NAME, VIDEO_NAME, OutputSet
+from runtime.progress import Progress
+from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
+from runtime.sources import FrameSource
+from runtime.windows import DEFAULT_STRIDE, DEFAULT_WINDOW, FixedSegments, Segment, SlidingWindows
+
+RESERVOIR = 2048  # latency samples kept per stage for percentiles (memory stays bounded)
+
+
+@dataclass
+class RunConfig:
+    models_dir: Path
+    out_dir: Path
+    provider: str = "cpu"
+    threads: int | None = None  # None: the CPUs this process may use
+    fused: bool = False
+    no_depth: bool = False
+    render: bool = False
+    window: int = DEFAULT_WINDOW
+    stride: int = DEFAULT_STRIDE
+    segments: list[Segment] | None = None
+    threshold: float | None = None  # None: the pose file's default
+    force_aspect: bool = False
+    progress: bool = False
+
+
+class LatencyStats:
+    """Count, mean, min, max exactly; percentiles from a fixed-size, seeded reservoir sample."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.n = 0
+        self.total = 0.0
+        self.min = float("inf")
+        self.max = 0.0
+        self.sample: list[float] = []
+        self._rng = random.Random(seed)
+
+    def add(self, ms: float) -> None:
+        self.n += 1
+        self.total += ms
+        self.min = min(self.min, ms)
+        self.max = max(self.max, ms)
+        if len(self.sample) < RESERVOIR:
+            self.sample.append(ms)
+        else:
+            j = self._rng.randrange(self.n)
+            if j < RESERVOIR:
+                self.sample[j] = ms
+
+    def as_dict(self) -> dict:
+        if not self.n:
+            return {"count": 0}
+        s = np.asarray(self.sample)
+        return {"count": self.n, "mean_ms": self.total / self.n, "min_ms": self.min, "max_ms": self.max,
+                "p50_ms": float(np.percentile(s, 50)), "p95_ms": float(np.percentile(s, 95))}
+
+
+@dataclass
+class StageModels:
+    """The loaded stages; `pose` xor `fused` runs the hands, `depth` may be None (no masking)."""
+
+    sessions: dict[str, StageSession]
+    action: ActionModel
+    pose: PoseModel | None = None
+    depth: DepthModel | None = None
+    fused: FusedFrameModel | None = None
+    detector: DetectorModel | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def load_models(models_dir: Path, provider: str = "cpu", threads: int | None = None, fused: bool = False,
+                no_depth: bool = False, threshold: float | None = None) -> StageModels:
+    """Open and check every stage the run needs; raises RuntimeModelError naming the first problem."""
+    models_dir = Path(models_dir)
+    threads = available_cpus() if threads is None else threads
+    manifest = read_manifest(models_dir)
+    have = {e.get("stage") for e in manifest.entries.values()}
+
+    def open_(stage: str) -> StageSession:
+        return open_stage(models_dir, stage, manifest, provider, threads)
+
+    sessions: dict[str, StageSession] = {}
+    notes: list[str] = []
+    pose = depth = frame = detector = None
+    if fused:
+        if "frame" not in have:
+            raise RuntimeModelError(f"--fused needs frame.onnx in {models_dir} (export it with sharp-export --frame)")
+        sessions["frame"] = open_("frame")
+        frame = FusedFrameModel(sessions["frame"], threshold)
+    else:
+        if "pose" not in have:
+            raise RuntimeModelError(f"{models_dir} has no pose stage (export it with sharp-export --stages pose)")
+        sessions["pose"] = open_("pose")
+        pose = PoseModel(sessions["pose"], threshold)
+        if no_depth:
+            notes.append("--no-depth: no depth stage run; the pose net saw unmasked frames")
+        elif "depth" in have:
+            sessions["depth"] = open_("depth")
+            depth = DepthModel(sessions["depth"])
+        else:
+            raise RuntimeModelError(
+                f"{models_dir} has no depth stage: export it (sharp-export --stages depth), or pass --no-depth "
+                "to run the pose net on unmasked frames"
+            )
+    if "action" not in have:
+        raise RuntimeModelError(f"{models_dir} has no action stage (export it with sharp-export --stages action)")
+    sessions["action"] = open_("action")
+    action = ActionModel(sessions["action"])
+    layout = {k: tuple(v) for k, v in FRAME_VECTOR_LAYOUT.items()}
+    if action.layout != layout or action.clip_length < 1:
+        raise RuntimeModelError(
+            f"{sessions['action'].path.name}: frame vector layout {action.layout} differs from this runtime's "
+            f"{layout}; re-export the action stage or update sharp-edge"
+        )
+    if "detector" in have:
+        sessions["detector"] = open_("detector")
+        detector = DetectorModel(sessions["detector"])
+    else:
+        notes.append("no detector stage in the models folder: no object, object label 0 in every frame vector")
+    return StageModels(sessions=sessions, action=action, pose=pose, depth=depth, fused=frame,
+                       detector=detector, notes=notes)
+
+
+class Camera:
+    """The user's intrinsics at each frame size met (scaled from the calibrated size when they differ)."""
+
+    def __init__(self, intrinsics: Intrinsics, force_aspect: bool = False) -> None:
+        self.base = intrinsics
+        self.force_aspect = force_aspect
+        self._by_size: dict[tuple[int, int], Intrinsics] = {}
+
+    def at(self, width: int, height: int) -> Intrinsics:
+        key = (width, height)
+        if key not in self._by_size:
+            self._by_size[key] = self.base.scaled_to(width, height, force=self.force_aspect)
+        return self._by_size[key]
+
+
+def undistorted_xyz(hands: Hands, cam: Intrinsics) -> np.ndarray:
+    """Camera-space joints with lens distortion removed: z * undistort(uv) (the graph lifts with a pinhole)."""
+    if cam.dist is None or not any(cam.dist):
+        return hands.xyz_mm
+    normalised = cv2.undistortPoints(hands.uv.reshape(-1, 1, 2).astype(np.float64), cam.matrix(),
+                                     cam.dist_coeffs()).reshape(-1, 2)
+    z = hands.z_mm.astype(np.float64)
+    return np.stack([normalised[:, 0] * z, normalised[:, 1] * z, z], axis=-1).astype(np.float32)
+
+
+def frame_record(index: int, timestamp: float, hands: Hands, xyz_mm: np.ndarray,
+                 obj: DetectedObject | None) -> dict:
+    def r(a: np.ndarray, nd: int = 4) -> list:
+        return np.round(a.astype(np.float64), nd).tolist()
+
+    record: dict = {"index": index, "timestamp": round(float(timestamp), 6), "hands": {}}
+    for h, name in enumerate(HANDS):
+        j = slice(h * JOINTS_PER_HAND, (h + 1) * JOINTS_PER_HAND)
+        record["hands"][name] = {
+            "presence": round(float(hands.presence[h]), 6),
+            "present": bool(hands.present[h]),
+            "uv": r(hands.uv[j]),
+            "xyz_mm": r(xyz_mm[j]),
+        }
+    record["object"] = None if obj is None else {
+        "box_xyxy": r(obj.box_xyxy, 2), "label_id": obj.object_id, "name": obj.name, "score": round(obj.score, 6),
+    }
+    return record
+
+
+def action_record(seg: Segment, frames: np.ndarray, result: ActionResult, source: str, truncated: bool) -> dict:
+    record = {
+        "start": seg.start, "end": seg.end, "source": source, "frames": frames.tolist(),
+        "label_id": result.label_id, "h2o_action_label": result.label_id + 1, "name": result.name,
+        "probability": round(result.probability, 6),
+        "top5": [{"label_id": i, "name": n, "probability": round(p, 6)} for i, n, p in result.top5],
+    }
+    if seg.id is not None:
+        record["segment_id"] = seg.id
+    if seg.label is not None:
+        record["gt_h2o_action_label"] = seg.label
+    if truncated:
+        record["truncated"] = True
+    return record
+
+
+def versions() -> dict[str, str]:
+    try:
+        from importlib.metadata import version
+
+        sharp = version("sharp-edge")
+    except Exception:
+        sharp = "unknown"
+    return {"sharp-edge": sharp, "onnxruntime": ort.__version__, "numpy": np.__version__,
+            "opencv": cv2.__version__, "python": platform.python_version()}
+
+
+class Pipeline:
+    """Runs one source through the models into an OutputSet; `run` returns the summary it wrote."""
+
+    def __init__(self, models: StageModels, camera: Camera, config: RunConfig) -> None:
+        self.models = models
+        self.camera = camera
+        self.config = config
+        self.latency: dict[str, LatencyStats] = {}
+        self.vectors: dict[int, np.ndarray] = {}
+        self.peak_vectors = 0
+        self.actions_done = 0
+        self.last_action: tuple[Segment, ActionResult] | None = None
+
+    def _timed(self, stage: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        self.latency.setdefault(stage, LatencyStats()).add((time.perf_counter() - t0) * 1000.0)
+        return out
+
+    def hands(self, rgb: np.ndarray, K: np.ndarray) -> Hands:
+        m = self.models
+        if m.fused is not None:
+            return self._timed("frame", m.fused, rgb, K)
+        depth = self._timed("depth", m.depth, rgb) if m.depth is not None else no_depth()
+        return self._timed("pose", m.pose, rgb, depth, K)
+
+    def classify(self, seg: Segment) -> tuple[np.ndarray, ActionResult]:
+        offsets = sample_indices(seg.length, self.models.action.clip_length, "uniform")
+        frames = seg.start + offsets
+        clip = np.stack([self.vectors[int(i)] for i in frames])
+        return frames, self._timed("action", self.models.action, clip)
+
+    def caption(self) -> str:
+        if self.last_action is None:
+            return "action: (first window pending)"
+        seg, res = self.last_action
+        return f"{res.name} {res.probability:.2f} (frames {seg.start}-{seg.end})"
+
+    def run(self, source: FrameSource, outputs: OutputSet) -> dict:
+        cfg = self.config
+        frames_out = outputs.jsonl(FRAMES_NAME)
+        actions_out = outputs.jsonl(ACTIONS_NAME)
+        video = None
+        if cfg.render:
+            from runtime.render import AnnotatedVideo
+
+            video = AnnotatedVideo(outputs.reserve(VIDEO_NAME), source.fps)
+        scheduler = FixedSegments(cfg.segments) if cfg.segments is not None else SlidingWindows(cfg.window, cfg.stride)
+        mode = "segments" if cfg.segments is not None else "window"
+        progress = Progress(source.frame_count, enabled=cfg.progress)
+        sizes: set[tuple[int, int]] = set()
+        n = 0
+        started = time.perf_counter()
+        decode_t0 = time.perf_counter()
+        try:
+            for frame in source:
+                self.latency.setdefault("decode", LatencyStats()).add((time.perf_counter() - decode_t0) * 1000.0)
+                t_frame = time.perf_counter()
+                h, w = frame.rgb.shape[:2]
+                sizes.add((w, h))
+                cam = self.camera.at(w, h)
+                K = cam.matrix()
+                hands = self.hands(frame.rgb, K)
+                obj = self._timed("detector", self.models.detector, frame.rgb) if self.models.detector else None
+                xyz = undistorted_xyz(hands, cam)
+                self.vectors[frame.index] = frame_vector(
+                    hands.uv, hands.z_mm, (w, h), None if obj is None else obj.box_xyxy,
+                    0 if obj is None else obj.object_id)
+                frames_out.write(frame_record(frame.index, frame.timestamp, hands, xyz, obj))
+                for seg in scheduler.add(frame.index):
+                    self._emit(seg, actions_out, mode, truncated=False)
+                if video is not None:
+                    self._timed("render", video.write, frame.rgb, hands, obj, self.caption())
+                self.peak_vectors = max(self.peak_vectors, len(self.vectors))
+                keep_from = scheduler.earliest_needed()
+                for i in [i for i in self.vectors if i < keep_from]:
+                    del self.vectors[i]
+                self.latency.setdefault("frame_total", LatencyStats()).add((time.perf_counter() - t_frame) * 1000.0)
+                n += 1
+                progress.update(n)
+                decode_t0 = time.perf_counter()
+            for seg in scheduler.finish():
+                self._emit(seg, actions_out, mode, truncated=mode == "segments")
+        finally:
+            progress.close()
+            source.close()
+            if video is not None:
+                video.close()
+        wall = time.perf_counter() - started
+        if n == 0:
+            from runtime.sources import SourceError
+
+            raise SourceError(f"{source.description}: no frames could be read")
+        summary = self.summary(source, n, wall, sizes, scheduler, video)
+        outputs.write_json(SUMMARY_NAME, summary)
+        return summary
+
+    def _emit(self, seg: Segment, out, mode: str, truncated: bool) -> None:
+        frames, result = self.classify(seg)
+        out.write(action_record(seg, frames, result, mode, truncated))
+        self.actions_done += 1
+        self.last_action = (seg, result)
+
+    def summary(self, source: FrameSource, n: int, wall: float, sizes: set, scheduler, video) -> dict:
+        cfg = self.config
+        m = self.models
+        sessions = m.sessions
+        untrained = {s: sess.untrained for s, sess in sessions.items()}
+        frame_stage = "fused frame.onnx (depth + mask + pose)" if m.fused else (
+            "depth.onnx + pose.onnx" if m.depth else "pose.onnx without depth (no masking)")
+        windows: dict = {"mode": "segments" if cfg.segments is not None else "sliding"}
+        if cfg.segments is None:
+            windows.update(window=cfg.window, stride=cfg.stride)
+        else:
+            windows.update(requested=len(cfg.segments), truncated=len(scheduler.truncated),
+                           skipped_beyond_input=[[s.start, s.end] for s in scheduler.skipped])
+        frame_sizes = sorted(sizes)
+        return {
+            "format": "sharp-run summary",
+            "versions": versions(),
+            "provider": {"requested": cfg.provider,
+                         "per_stage": {s: sess.providers for s, sess in sessions.items()},
+                         "threads": cfg.threads if cfg.threads is not None else available_cpus()},
+            "models": {s: sess.describe() for s, sess in sessions.items()},
+            "models_dir": str(cfg.models_dir),
+            "untrained": any(untrained.values()),
+            "untrained_stages": sorted(s for s, u in untrained.items() if u),
+            "stages": {"frame": frame_stage, "detector": "detector.onnx" if m.detector else None,
+                       "action": "action.onnx"},
+            "threshold": (m.fused or m.pose).threshold,
+            "input": source.describe(),
+            "frame_sizes": [list(s) for s in frame_sizes],
+            "intrinsics": {f"{w}x{h}": self.camera.at(w, h).to_dict() for w, h in frame_sizes},
+            "frames": n,
+            "actions": self.actions_done,
+            "windows": windows,
+            "wall_s": wall,
+            "frames_per_second": n / wall if wall > 0 else None,
+            "latency": {s: st.as_dict() for s, st in self.latency.items()},
+            "peak_frame_vectors_held": self.peak_vectors,
+            "rendered": None if video is None else {"file": VIDEO_NAME, "frames": video.frames, "codec": "mp4v"},
+            "notes": m.notes + (["UNTRAINED model(s): outputs are meaningless"] if any(untrained.values()) else []),
+        }
