@@ -13,8 +13,9 @@ STAGE_BUILDERS: dict[str, str] = {
     "pose": "export.pose:build",
     "action": "export.action:build",
     "detector": "export.detector:build",
+    "frame": "export.frame:build",  # optional fused depth + pose graph
 }
-ALL_STAGES = tuple(STAGE_BUILDERS)
+ALL_STAGES = ("depth", "pose", "action", "detector")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -23,7 +24,7 @@ def parser() -> argparse.ArgumentParser:
         description="Export SHARP stages to ONNX with metadata, a manifest and a parity check. "
         "Without weights a stage is exported UNTRAINED (deterministic initialisation) and marked so.",
     )
-    p.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(ALL_STAGES)}")
+    p.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGE_BUILDERS)}")
     p.add_argument("--all", action="store_true", help="export every stage")
     p.add_argument("--out", type=Path, default=Path("models"), help="output folder (default: models)")
     p.add_argument("--pose-weights", type=Path, help="authors' EffHandEgoNet3D checkpoint_best.pth")
@@ -42,13 +43,15 @@ def parser() -> argparse.ArgumentParser:
 
 def selected_stages(args: argparse.Namespace) -> list[str]:
     if args.all:
-        return list(ALL_STAGES)
+        return list(ALL_STAGES) + (["frame"] if args.frame else [])
     if not args.stages:
         raise SystemExit("sharp-export: name --stages (e.g. --stages pose,action) or --all")
     names = [s.strip() for s in args.stages.split(",") if s.strip()]
+    if args.frame and "frame" not in names:
+        names.append("frame")
     unknown = [s for s in names if s not in STAGE_BUILDERS]
     if unknown:
-        raise SystemExit(f"sharp-export: unknown stage(s) {', '.join(unknown)}; choose from {', '.join(ALL_STAGES)}")
+        raise SystemExit(f"sharp-export: unknown stage(s) {', '.join(unknown)}; choose from {', '.join(STAGE_BUILDERS)}")
     return names
 
 

@@ -319,7 +319,8 @@ class ReassembleStage(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.layers = nn.ModuleList(
-            [nn.Identity(), nn.Identity(), ReassembleLayer(NECK_WIDTHS[2], False), ReassembleLayer(NECK_WIDTHS[3], True)]
+            [nn.Identity(), nn.Identity(),
+             ReassembleLayer(NECK_WIDTHS[2], downsample=False), ReassembleLayer(NECK_WIDTHS[3], downsample=True)]
         )
         self.readout_projects = nn.ModuleList(
             [nn.Identity(), nn.Identity()] + [nn.Sequential(nn.Linear(2 * HIDDEN, HIDDEN), nn.GELU()) for _ in range(2)]

@@ -52,3 +52,23 @@ class ActionStage(nn.Module):
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor]:
         return (self.net(frames),)
+
+
+class FrameStage(nn.Module):
+    """Fused per-frame graph: (image_depth, image, K, image_size, threshold) -> pose outputs + depth.
+
+    The depth net's map goes straight into the pose stage's mask, so a GPU runs the whole per-frame
+    path without a host round trip. Same numbers as depth.onnx followed by pose.onnx.
+    """
+
+    def __init__(self, depth: nn.Module, pose: PoseStage) -> None:
+        super().__init__()
+        self.depth = depth
+        self.pose = pose
+
+    def forward(
+        self, image_depth: torch.Tensor, image: torch.Tensor, K: torch.Tensor, image_size: torch.Tensor,
+        threshold: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        depth = self.depth(image_depth)
+        return (*self.pose(image, depth[:, None], K, image_size, threshold), depth)

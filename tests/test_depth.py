@@ -30,12 +30,12 @@ from sharp_ref.dpt_hybrid import (
     init_dpt_hybrid, same_padding, standardise_weight,
 )
 from sharp_ref.dpt_loading import midas_to_hf, read_dpt_hybrid_checkpoint, validate_dpt_hybrid_config
+from tests.conftest import SHARED, manifest
 
 safetensors_torch = pytest.importorskip("safetensors.torch")
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
-MANIFEST = json.loads((SHARED / "dpt_hybrid.json").read_text())
-HF_CONFIG = json.loads((SHARED / "dpt_hybrid_config.json").read_text())
+MANIFEST = manifest("dpt_hybrid")
+HF_CONFIG = json.loads((SHARED / "reference" / "dpt_hybrid_config.json").read_text())
 PARAMETERS = 122_377_985  # from the reference notes
 PARITY_ATOL = 1e-3  # fp32 noise on the depth map (ORT vs torch measured ~3e-4)
 
@@ -144,8 +144,8 @@ def hf_folder(tmp_path_factory, made_up) -> Path:
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory, hf_folder):
-    """depth.onnx from the HF folder, exported once: (result, stage, out_dir)."""
+def depth_export(tmp_path_factory, hf_folder):
+    """depth.onnx from the HF folder, exported once per module: (result, stage, out_dir)."""
     out = tmp_path_factory.mktemp("models")
     (stage,) = build_depth(argparse.Namespace(depth_weights=hf_folder))
     result = export_stage(stage, out, log=lambda *_: None)
@@ -468,8 +468,8 @@ def test_cli_reports_a_bad_checkpoint_in_one_line(tmp_path, capsys):
 
 
 # --- depth.onnx ---------------------------------------------------------------------------------------------
-def test_exported_depth_matches_the_reference(exported):
-    result, stage, _ = exported
+def test_exported_depth_matches_the_reference(depth_export):
+    result, stage, _ = depth_export
     assert stage.tolerances["depth"] == pytest.approx(PARITY_ATOL)  # map max below 10: the absolute floor
     assert 0 < result.max_abs_diff["depth"] <= PARITY_ATOL
     reference = stage.reference.outputs
@@ -478,9 +478,9 @@ def test_exported_depth_matches_the_reference(exported):
     assert reference.min() >= 0 and float(reference.std()) > 0.1 and float((reference == 0).float().mean()) < 0.5
 
 
-def test_exported_file_on_disk_matches_an_independent_forward(exported, hf_folder):
+def test_exported_file_on_disk_matches_an_independent_forward(depth_export, hf_folder):
     """A fresh image, the unfolded model, and the normalisation done here rather than by DepthStage."""
-    result, stage, _ = exported
+    result, stage, _ = depth_export
     model = stage.reference.module.model
     x = torch.rand(1, 3, 384, 384, generator=torch.Generator().manual_seed(11))
     got = run_onnx(result.path, {"image": x.numpy()})["depth"]
@@ -491,8 +491,8 @@ def test_exported_file_on_disk_matches_an_independent_forward(exported, hf_folde
     assert float(expected.std()) > 0.1
 
 
-def test_exported_graph_is_plain_and_stamped(exported, hf_folder):
-    result, _, out = exported
+def test_exported_graph_is_plain_and_stamped(depth_export, hf_folder):
+    result, _, out = depth_export
     model = onnx.load(str(result.path))
     ops = {n.op_type for n in model.graph.node}
     assert "BatchNormalization" not in ops  # weight standardisation folded
