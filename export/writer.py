@@ -16,6 +16,7 @@ import onnx
 import torch
 from onnx import TensorProto, helper
 
+from export.flops import count_flops
 from export.stage import ExportStage
 from runtime import contract as C
 from runtime.facts import stage_facts
@@ -41,6 +42,7 @@ class ExportResult:
     weights: str
     source: str
     io: dict
+    flops: int = 0
 
     def manifest_entry(self) -> dict:
         return {
@@ -54,6 +56,7 @@ class ExportResult:
             "simplified": self.simplified,
             "simplify_note": self.simplify_note,
             "parity_max_abs_diff": self.max_abs_diff,
+            "flops_per_item": self.flops,
             "io": self.io,
         }
 
@@ -244,6 +247,7 @@ def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResul
             f"{c.stage}: ONNX output differs from the torch reference beyond tolerance: "
             + ", ".join(f"{k} max |diff| {diffs[k]:.3g} (tolerance {stage.tolerances.get(k, 0.0)})" for k in bad)
         )
+    flops = count_flops(model)
     path = Path(out_dir) / stage.file_name
     atomic_write_bytes(path, data)
     log(f"{c.stage}: wrote {path.name} ({len(data) / 1e6:.1f} MB, {note}); parity max |diff| "
@@ -251,7 +255,7 @@ def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResul
     return ExportResult(
         path=path, stage=c.stage, sha256=hashlib.sha256(data).hexdigest(), max_abs_diff=diffs,
         simplified=simplified, simplify_note=note, untrained=stage.untrained, weights=stage.weights,
-        source=stage.source, io=c.as_dict(),
+        source=stage.source, io=c.as_dict(), flops=flops,
     )
 
 

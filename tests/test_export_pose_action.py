@@ -78,6 +78,9 @@ def test_manifest_lists_files_with_their_sha256(exported):
         assert e["sha256"] == hashlib.sha256((exported / name).read_bytes()).hexdigest()
         assert e["io"] == C.STAGES[e["stage"]].as_dict()
         assert all(v < 1e-2 for v in e["parity_max_abs_diff"].values())
+    # FLOPs counted from the graph (2 per MAC) agree with sharp_models.md: 36.8 G per frame, ~9 M per clip
+    assert files["pose.onnx"]["flops_per_item"] / 1e9 == pytest.approx(36.8, abs=0.05)
+    assert files["action.onnx"]["flops_per_item"] / 1e6 == pytest.approx(8.87, abs=0.05)
 
 
 def test_pose_heatmaps_and_z_equal_the_bare_network(pose_sess, pose_net):
