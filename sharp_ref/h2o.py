@@ -13,10 +13,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from calib.intrinsics import Intrinsics, IntrinsicsError
-from runtime.facts import H2O_INTRINSICS, JOINTS_PER_HAND, NUM_JOINTS
+from runtime.facts import FRAME_VECTOR_LENGTH, H2O_INTRINSICS, JOINTS_PER_HAND, NUM_JOINTS
+from runtime.frame_vector import frame_vector
 
 CAMERA = "cam4"
 RGB_DIR = "rgb"
@@ -25,6 +27,7 @@ HAND_POSE_DIR = "hand_pose"
 OBJ_POSE_DIR = "obj_pose"
 ACTION_LABEL_DIR = "action_label"
 DEPTH_CACHE_DIR = "depth_est_low"  # the authors' name for the cached DPT-Hybrid uint8 maps
+DETECTOR_DIR = "obj_pose_ownmodel"  # YOLOv7 --save-txt files, one a frame (the authors' name)
 PRED_POSE_DIR = "hand_pose_3d_own"  # cached network poses: 42 x (u px, v px, z mm) a frame
 INTRINSICS_FILE = "cam_intrinsics.txt"
 HAND_POSE_VALUES = 2 * (1 + 3 * JOINTS_PER_HAND)  # 128
@@ -102,6 +105,22 @@ def read_yolo_labels(path: str | Path, frame_size: tuple[int, int]) -> tuple[np.
 
 def frame_name(index: int, suffix: str) -> str:
     return f"{index:06d}{suffix}"
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise H2OError(f"{path}: missing or unreadable frame")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_cache(path: Path) -> np.ndarray:
+    q = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if q is None:
+        raise H2OError(f"{path}: missing pseudo-depth; run `sharp-depth-cache` on the dataset first")
+    if q.dtype != np.uint8 or q.ndim != 2:
+        raise H2OError(f"{path}: expected an 8-bit single-channel depth PNG, got {q.dtype} {q.shape}")
+    return q
 
 
 # --- camera ----------------------------------------------------------------------------------------
@@ -230,3 +249,45 @@ def check_root(root: str | Path) -> Path:
     if not root.is_dir():
         raise H2OError(f"{root}: dataset folder not found")
     return root
+
+
+# --- action clips as frame vectors ------------------------------------------------------------
+POSE_SOURCES = ("gt", "pred")
+OBJECT_SOURCES = ("gt", "detector")
+
+
+def clip_vectors(root: Path, clip: ActionClip, pose_source: str = "gt", object_source: str = "gt",
+                 pose_root: Path | None = None, pose_folder: str = PRED_POSE_DIR,
+                 detector_folder: str = DETECTOR_DIR) -> np.ndarray:
+    """Every frame of a clip (start_act..end_act) as the authors' 135-number vector -> (T,135) float32.
+
+    pose_source gt: GT joints projected with K, z in metres, unannotated hands zeroed; pred: cached network
+    poses (u, v px, z mm) from `pose_root/<path>/cam4/<pose_folder>/`, not zeroed (as their files are).
+    object_source gt: box around the 21 projected object points, label = obj_pose id; detector: YOLO
+    txt files in `cam4/<detector_folder>/`, the GT label kept when a frame has no detection.
+    """
+    cam_dir = root / clip.cam_dir
+    cam = sequence_intrinsics(cam_dir)
+    K, size = cam.matrix(), (cam.width, cam.height)
+    pred_dir = (pose_root or root) / clip.cam_dir / pose_folder
+    out = np.zeros((len(clip.frames), FRAME_VECTOR_LENGTH), np.float32)
+    for row, f in enumerate(clip.frames):
+        if pose_source == "gt":
+            xyz, present = read_hand_pose(cam_dir / HAND_POSE_DIR / frame_name(f, ".txt"))
+            uv, z_mm = project(xyz, K), xyz[:, 2] * 1000.0
+            absent = np.repeat(~present, JOINTS_PER_HAND)
+            uv[absent], z_mm[absent] = 0.0, 0.0
+        elif pose_source == "pred":
+            uv, z_mm = read_pred_pose(pred_dir / frame_name(f, ".txt"))
+            present = None
+        else:
+            raise ValueError(f"unknown pose source {pose_source!r}; choose from {', '.join(POSE_SOURCES)}")
+        obj_id, points = read_obj_pose(cam_dir / OBJ_POSE_DIR / frame_name(f, ".txt"))
+        box = object_box(points, K) if obj_id != 0 else None
+        if object_source == "detector":
+            det_box, det_id = read_yolo_labels(cam_dir / detector_folder / frame_name(f, ".txt"), size)
+            box, obj_id = det_box, obj_id if det_id is None else det_id
+        elif object_source != "gt":
+            raise ValueError(f"unknown object source {object_source!r}; choose from {', '.join(OBJECT_SOURCES)}")
+        out[row] = frame_vector(uv, z_mm, size, box, obj_id, present=present, zero_absent=present is not None)
+    return out

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from runtime.facts import IMAGENET_MEAN, IMAGENET_STD, POSE_INPUT_SIZE
+from runtime.facts import IMAGENET_MEAN, IMAGENET_STD
 from sharp_ref.action_transformer import Hand3DActionTransformer
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D
 from sharp_ref.geometry import lift, soft_argmax, to_pixels
@@ -34,7 +34,7 @@ class PoseStage(nn.Module):
         self, image: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_size: torch.Tensor,
         threshold: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
-        keep = mask_from_depth(depth, (POSE_INPUT_SIZE, POSE_INPUT_SIZE), threshold)
+        keep = mask_from_depth(depth, (image.shape[-2], image.shape[-1]), threshold)
         x = (image * keep - self.mean) / self.std
         heatmaps, left, right, z = self.net(x)
         handedness = torch.stack([left, right], dim=1)

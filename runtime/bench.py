@@ -1,0 +1,268 @@
+"""`sharp-bench`: per-stage latency, throughput, memory and FLOP efficiency against this machine's peak.
+
+Every figure has its physical limit beside it: FLOPs per item come from the graph (counted at export,
+stored in the manifest), the fp32 GEMM peak is measured with onnxruntime's MatMul in the same run and
+with the same threads. `--compare-torch` times the torch reference on the same inputs (it needs the
+export extra; the rest runs on a torch-free edge install).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from runtime.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
+from runtime.gemm_peak import measure_gemm_peak
+from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
+
+STAGE_ORDER = ("depth", "pose", "detector", "action", "frame")
+SYMBOLIC_SIZES = {"depth_h": 384, "depth_w": 384}
+
+
+def sample_feeds(stage: StageSession, batch: int = 1, seed: int = 0) -> dict[str, np.ndarray]:
+    """Valid inputs of each graph input's contract shape (images in [0,1], H2O camera, plausible vectors)."""
+    rng = np.random.default_rng(seed)
+    feeds: dict[str, np.ndarray] = {}
+    i = H2O_INTRINSICS
+    for inp in stage.session.get_inputs():
+        shape = [batch if (d is None or d == "batch") else (SYMBOLIC_SIZES.get(d, 1) if isinstance(d, str) else d)
+                 for d in inp.shape]
+        if inp.name == "K":
+            k = np.array([[i["fx"], 0, i["cx"]], [0, i["fy"], i["cy"]], [0, 0, 1]], np.float32)
+            feeds[inp.name] = np.repeat(k[None], batch, 0)
+        elif inp.name == "image_size":
+            feeds[inp.name] = np.tile(np.array([[i["width"], i["height"]]], np.float32), (batch, 1))
+        elif inp.name == "threshold":
+            feeds[inp.name] = np.array([DEFAULT_THRESHOLD], np.float32)
+        elif inp.name == "frames":
+            f = rng.random(shape, dtype=np.float32)
+            f[..., 134] = rng.integers(1, 9, size=shape[0])[:, None]
+            feeds[inp.name] = f
+        elif inp.name in ("conf_threshold", "iou_threshold"):
+            feeds[inp.name] = np.array([0.25 if inp.name.startswith("conf") else 0.45], np.float32)
+        else:
+            feeds[inp.name] = rng.random(shape, dtype=np.float32) * (50.0 if inp.name == "depth" else 1.0)
+    return feeds
+
+
+def _read_hwm_kb() -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _reset_hwm() -> bool:
+    """Reset the process's peak-RSS counter (Linux), so each stage's peak is its own."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def time_calls(fn, warmup: int, runs: int, min_seconds: float = 0.0) -> list[float]:
+    """Wall times in ms of `runs` calls (more until `min_seconds` have passed) after `warmup` calls."""
+    for _ in range(warmup):
+        fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < runs or (time.perf_counter() - start) < min_seconds:
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1000.0)
+    return times
+
+
+def summarise(times_ms: list[float], batch: int) -> dict:
+    a = np.asarray(times_ms)
+    med = float(np.median(a))
+    return {"runs": len(a), "min_ms": float(a.min()), "median_ms": med, "p95_ms": float(np.percentile(a, 95)),
+            "items_per_s": batch * 1000.0 / med}
+
+
+def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, threads: int, batch: int,
+                warmup: int, runs: int, min_seconds: float) -> tuple[dict, StageSession]:
+    reset = _reset_hwm()
+    stage = open_stage(models_dir, stage_name, manifest, provider, threads)
+    feeds = sample_feeds(stage, batch)
+    times = time_calls(lambda: stage.session.run(None, feeds), warmup, runs, min_seconds)
+    hwm = _read_hwm_kb()
+    row = {"stage": stage_name, "file": stage.path.name, "batch": batch, **summarise(times, batch),
+           "peak_rss_mb": hwm / 1024 if (hwm is not None and reset) else None,
+           "precision": stage.metadata.get("sharp.precision", "fp32"), "untrained": stage.untrained,
+           "providers": stage.providers}
+    flops = stage.manifest_entry.get("flops_per_item")
+    if flops:
+        row["gflops_per_item"] = flops / 1e9
+        row["achieved_gflops"] = flops * batch / (row["median_ms"] / 1000.0) / 1e9
+    return row, stage
+
+
+def compare_torch(stage: StageSession, feeds: dict[str, np.ndarray], threads: int, warmup: int, runs: int,
+                  min_seconds: float) -> dict:
+    """Time the torch reference of this stage on the same inputs (needs the export extra)."""
+    ref = importlib.import_module("sharp_ref.bench_torch")
+    fn = ref.reference_call(stage.stage, stage.facts, feeds, threads)
+    return summarise(time_calls(fn, warmup, runs, min_seconds), next(iter(feeds.values())).shape[0])
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run_bench(args: argparse.Namespace) -> dict:
+    models_dir = Path(args.models)
+    threads = args.threads or available_cpus()
+    manifest = read_manifest(models_dir)
+    have = [s for s in STAGE_ORDER if manifest.entry_for_stage(s)]
+    stages = [s.strip() for s in args.stages.split(",")] if args.stages else have
+    missing = [s for s in stages if s not in have]
+    if missing:
+        raise RuntimeModelError(f"{models_dir}: no {', '.join(missing)} stage in {manifest.path.name}")
+    peak = measure_gemm_peak(threads, providers=None)
+    rows = []
+    for name in stages:
+        row, stage = bench_stage(models_dir, name, manifest, args.provider, threads, args.batch, args.warmup,
+                                 args.runs, args.min_seconds)
+        if "achieved_gflops" in row:
+            row["fraction_of_gemm_peak"] = row["achieved_gflops"] / peak["gflops_best"]
+        if args.compare_torch:
+            t = compare_torch(stage, sample_feeds(stage, args.batch), threads, args.warmup, args.runs,
+                              args.min_seconds)
+            row["torch"] = t
+            row["ort_speedup_vs_torch"] = t["median_ms"] / row["median_ms"]
+        rows.append(row)
+        print(format_row(row), file=sys.stderr)
+        del stage
+    report = {
+        "format": "sharp-bench report",
+        "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "threads": threads,
+                    "platform": platform.platform()},
+        "provider": args.provider,
+        "versions": {"onnxruntime": ort.__version__, "numpy": np.__version__, "python": platform.python_version()},
+        "gemm_peak": peak,
+        "stages": rows,
+    }
+    if args.video:
+        report["end_to_end"] = end_to_end(args, threads, rows)
+    return report
+
+
+def end_to_end(args: argparse.Namespace, threads: int, rows: list[dict]) -> dict:
+    """Run sharp-run's pipeline on a video and compare its time per frame with the sum of its stages."""
+    e2e = importlib.import_module("runtime.bench_pipeline")
+    return e2e.measure(args, threads, rows)
+
+
+def format_row(row: dict) -> str:
+    s = f"{row['stage']:>9}: median {row['median_ms']:8.1f} ms  min {row['min_ms']:8.1f}  p95 {row['p95_ms']:8.1f}"
+    if "achieved_gflops" in row:
+        s += f"  {row['achieved_gflops']:6.1f} GFLOP/s ({100 * row.get('fraction_of_gemm_peak', 0):4.1f}% of peak)"
+    if "ort_speedup_vs_torch" in row:
+        s += f"  torch {row['torch']['median_ms']:.1f} ms (ORT x{row['ort_speedup_vs_torch']:.2f})"
+    return s
+
+
+def plot(report: dict, path: Path) -> None:
+    """A bar chart of median latency per stage (ORT, and torch when measured), drawn with OpenCV."""
+    import cv2
+
+    rows = report["stages"]
+    w, h, left, top, bar = 900, 110 + 60 * len(rows), 140, 60, 22
+    img = np.full((h, w, 3), 255, np.uint8)
+    vmax = max([r["median_ms"] for r in rows] + [r["torch"]["median_ms"] for r in rows if "torch" in r] + [1.0])
+    scale = (w - left - 200) / vmax
+    cv2.putText(img, f"sharp-bench: median ms per item ({report['machine']['threads']} threads, "
+                f"{report['provider']})", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    for k, r in enumerate(rows):
+        y = top + 60 * k
+        cv2.putText(img, r["stage"], (10, y + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.rectangle(img, (left, y), (left + int(r["median_ms"] * scale), y + bar), (200, 120, 40), -1)
+        label = f"ORT {r['median_ms']:.1f} ms"
+        if "fraction_of_gemm_peak" in r:
+            label += f" ({100 * r['fraction_of_gemm_peak']:.0f}% peak)"
+        cv2.putText(img, label, (left + int(r["median_ms"] * scale) + 6, y + 16), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        if "torch" in r:
+            y2 = y + bar + 4
+            cv2.rectangle(img, (left, y2), (left + int(r["torch"]["median_ms"] * scale), y2 + bar // 2),
+                          (60, 60, 200), -1)
+            cv2.putText(img, f"torch {r['torch']['median_ms']:.1f} ms", (left + int(r["torch"]["median_ms"] * scale)
+                        + 6, y2 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError("could not encode the chart as PNG")
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(png.tobytes())
+    os.replace(tmp, path)  # never a half-written chart under the final name
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sharp-bench", description=__doc__.splitlines()[0])
+    p.add_argument("--models", type=Path, default=Path("models"))
+    p.add_argument("--stages", help="comma-separated (default: every stage in the manifest)")
+    p.add_argument("--provider", default="cpu", choices=["cpu", "cuda", "tensorrt"])
+    p.add_argument("--threads", type=int, help="default: the CPUs this process may use")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--min-seconds", type=float, default=0.0, help="keep timing each stage at least this long")
+    p.add_argument("--compare-torch", action="store_true", help="also time the torch reference (export extra)")
+    p.add_argument("--video", type=Path, help="also time sharp-run end to end on this video")
+    p.add_argument("--intrinsics", type=Path, help="cam.json for --video (default: H2O cam4)")
+    p.add_argument("--every", type=int, default=1, help="light mode for the end-to-end run")
+    p.add_argument("--out", type=Path, help="write the report as JSON")
+    p.add_argument("--plot", type=Path, help="write a PNG chart")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        if args.batch < 1 or args.runs < 1 or args.warmup < 0:
+            raise RuntimeModelError("--batch and --runs must be at least 1, --warmup at least 0")
+        report = run_bench(args)
+        text = json.dumps(report, indent=2) + "\n"
+        if args.out:
+            atomic_write_text(args.out, text)
+        else:
+            print(text)
+        if args.plot:
+            plot(report, args.plot)
+    except ModuleNotFoundError as e:
+        print(f"sharp-bench: error: {e.name} is not installed (--compare-torch needs the export extra)",
+              file=sys.stderr)
+        return 1
+    except (RuntimeModelError, OSError, ValueError) as e:
+        print(f"sharp-bench: error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

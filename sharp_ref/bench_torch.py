@@ -1,0 +1,52 @@
+"""The torch reference of each stage as a timed callable, for `sharp-bench --compare-torch`.
+
+Same architecture, same inputs, eager mode, `torch.inference_mode`, the same thread count as the
+onnxruntime session. Weights do not change the cost, so untrained builds are used: timing only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+
+def reference_module(stage: str, facts: dict) -> torch.nn.Module:
+    from sharp_ref import stages as S
+
+    if stage in ("pose", "frame"):
+        from sharp_ref.effhandegonet3d import build_effhandegonet3d
+
+        pose = S.PoseStage(build_effhandegonet3d()[0])
+    if stage in ("depth", "frame"):
+        from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid
+
+        depth = DepthStage(build_dpt_hybrid()[0])
+    if stage == "pose":
+        return pose.eval()
+    if stage == "depth":
+        return depth.eval()
+    if stage == "frame":
+        return S.FrameStage(depth, pose).eval()
+    if stage == "action":
+        from sharp_ref.action_transformer import build_action_transformer
+
+        return S.ActionStage(build_action_transformer()[0]).eval()
+    if stage == "detector":
+        from sharp_ref.yolov7 import build_for_bench
+
+        return build_for_bench(facts).eval()
+    raise KeyError(f"no torch reference for stage {stage!r}")
+
+
+def reference_call(stage: str, facts: dict, feeds: dict[str, np.ndarray], threads: int) -> Callable[[], object]:
+    torch.set_num_threads(threads)
+    module = reference_module(stage, facts)
+    inputs = tuple(torch.from_numpy(v) for v in feeds.values())
+
+    def call() -> object:
+        with torch.inference_mode():
+            return module(*inputs)
+
+    return call
