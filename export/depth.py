@@ -78,7 +78,7 @@ def build(args: argparse.Namespace) -> list[ExportStage]:
                 "architecture": "DPT-Hybrid (MiDaS v3.0), Hugging Face Intel/dpt-hybrid-midas layout",
                 "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
                 "weight_standardisation": f"folded into {folded} conv weights before export",
-                "preprocess": "runtime.depth_preprocess.preprocess_depth: cv2.INTER_LINEAR squash, RGB / 255",
+                "preprocess": "runtime.depth_preprocess.preprocess_depth: PIL-exact BILINEAR squash, RGB / 255",
             },
         )
     ]

@@ -22,6 +22,7 @@ from runtime import contract as C
 from runtime.facts import stage_facts
 
 OPSET = 17
+META_PRECISION = "sharp.precision"  # "fp32", "fp16" or "int8" (export.variants)
 
 _ONNX_DTYPES = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64, "float16": TensorProto.FLOAT16}
 
@@ -43,9 +44,11 @@ class ExportResult:
     source: str
     io: dict
     flops: int = 0
+    precision: str = "fp32"
+    drift: dict | None = None  # a variant's measured drift from fp32 (export.variants.Drift.as_dict)
 
     def manifest_entry(self) -> dict:
-        return {
+        entry = {
             "file": self.path.name,
             "stage": self.stage,
             "sha256": self.sha256,
@@ -58,7 +61,11 @@ class ExportResult:
             "parity_max_abs_diff": self.max_abs_diff,
             "flops_per_item": self.flops,
             "io": self.io,
+            "precision": self.precision,
         }
+        if self.drift is not None:
+            entry["drift"] = self.drift
+        return entry
 
 
 def versions() -> dict[str, str]:
@@ -134,7 +141,7 @@ def simplify(model: onnx.ModelProto, contract: C.StageContract) -> tuple[onnx.Mo
     return simplified, True, "simplified with onnxsim"
 
 
-def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str) -> None:
+def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str, precision: str = "fp32") -> None:
     c = stage.contract
     facts = stage_facts(c.stage)
     facts.update(stage.extra_facts)
@@ -148,6 +155,7 @@ def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str) -> Non
         C.META_IO: C.encode(c.as_dict()),
         "sharp.source": stage.source,
         "sharp.simplify": simplify_note,
+        META_PRECISION: precision,
     }
     del model.metadata_props[:]
     for k, v in meta.items():
@@ -220,8 +228,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResult:
-    """The whole path for one stage; raises ExportError (nothing written) if parity fails."""
+def export_stage(stage: ExportStage, out_dir: Path, *, log=print, variant=None) -> ExportResult:
+    """The whole path for one stage; raises ExportError (nothing written) if parity fails.
+
+    `variant(model, stage_name, input_names)`, when given, derives a reduced-precision graph from the
+    fp32 one that passed parity (an object with .model, .precision, .drift; export.variants.VariantPlan);
+    that graph is written instead of the fp32 one, under the same name.
+    """
     import hashlib
 
     c = stage.contract
@@ -248,14 +261,25 @@ def export_stage(stage: ExportStage, out_dir: Path, *, log=print) -> ExportResul
             + ", ".join(f"{k} max |diff| {diffs[k]:.3g} (tolerance {stage.tolerances.get(k, 0.0)})" for k in bad)
         )
     flops = count_flops(model)
+    precision, drift = "fp32", None
+    if variant is not None:
+        derived = variant(model, c.stage, [i.name for i in model.graph.input])
+        model, precision, drift = derived.model, derived.precision, derived.drift
+        stamp(model, stage, note, precision)
+        try:
+            onnx.checker.check_model(model, full_check=True)
+        except Exception as e:
+            raise ExportError(f"{c.stage}: onnx.checker rejected the {precision} graph: {e}") from None
+        data = model.SerializeToString()
     path = Path(out_dir) / stage.file_name
     atomic_write_bytes(path, data)
-    log(f"{c.stage}: wrote {path.name} ({len(data) / 1e6:.1f} MB, {note}); parity max |diff| "
+    shown = "" if precision == "fp32" else f"{precision} variant, fp32 graph's "
+    log(f"{c.stage}: wrote {path.name} ({len(data) / 1e6:.1f} MB, {note}); {shown}parity max |diff| "
         + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
     return ExportResult(
         path=path, stage=c.stage, sha256=hashlib.sha256(data).hexdigest(), max_abs_diff=diffs,
         simplified=simplified, simplify_note=note, untrained=stage.untrained, weights=stage.weights,
-        source=stage.source, io=c.as_dict(), flops=flops,
+        source=stage.source, io=c.as_dict(), flops=flops, precision=precision, drift=drift,
     )
 
 
@@ -269,9 +293,9 @@ def write_manifest(out_dir: Path, results: list[ExportResult]) -> Path:
             entries = {e["file"]: e for e in old.get("files", [])}
         except (ValueError, KeyError, TypeError):
             print(f"WARNING: {path} was unreadable and is rewritten", file=sys.stderr)
-    for r in results:
-        entries = {f: e for f, e in entries.items() if e.get("stage") != r.stage or f == r.path.name}
+    for r in results:  # by file name: one stage may have several files (detector.onnx, detector_nms.onnx)
         entries[r.path.name] = r.manifest_entry()
+    entries = {f: e for f, e in entries.items() if (Path(out_dir) / f).is_file()}  # forget deleted files
     doc = {
         "format": "sharp-edge manifest",
         "contract_version": C.CONTRACT_VERSION,

@@ -98,6 +98,22 @@ DETECTOR = StageContract(
     ),
 )
 
+DETECTOR_NMS = StageContract(
+    stage="detector",
+    doc="YOLOv7 decoded predictions plus class-aware NMS (onnxruntime NonMaxSuppression) in the graph.",
+    inputs=(
+        DETECTOR.inputs[0],
+        TensorSpec("conf_threshold", (1,), doc="keep detections with objectness x class score > this"),
+        TensorSpec("iou_threshold", (1,), doc="suppress same-class boxes whose IoU with a kept one > this"),
+    ),
+    outputs=(
+        DETECTOR.outputs[0],
+        TensorSpec("detections", ("detections", 7),
+                   doc="[batch index, x1, y1, x2, y2 (input px), score, class], by batch then score descending"),
+    ),
+)
+"""Optional second detector file (`detector_nms.onnx`, `sharp-export --detector-nms`): same stage, NMS inside."""
+
 STAGES: dict[str, StageContract] = {c.stage: c for c in (DEPTH, POSE, ACTION, DETECTOR, FRAME)}
 
 # --- Metadata ----------------------------------------------------------------------------------------

@@ -1,31 +1,50 @@
 """The depth stage's image preparation, torch-free, shared by the runtime and the reference pipeline.
 
-DPT-Hybrid as SHARP ran it squashes the whole frame to 384x384 (no aspect kept, no crop or pad) with a
-bilinear filter and normalises (x/255 - 0.5)/0.5. The normalisation lives in the graph (depth.onnx and
-`sharp_ref.dpt_hybrid.DepthStage` both apply it), so this function stops at RGB in [0,1].
+DPT-Hybrid as SHARP ran it (Hugging Face DPTFeatureExtractor for Intel/dpt-hybrid-midas) squashes the
+whole uint8 RGB frame to 384x384 (no aspect kept, no crop or pad) with PIL's BILINEAR resize, which
+antialiases when shrinking, and then normalises (x/255 - 0.5)/0.5. The default here reproduces that
+resize bit for bit without Pillow (`runtime.pil_resize`), so depth.onnx sees exactly the authors' input;
+OpenCV's INTER_LINEAR samples only the 2x2 nearest pixels and gives a sharper, different image.
+The normalisation lives in the graph (depth.onnx and `sharp_ref.dpt_hybrid.DepthStage` both apply
+it), so this function stops at RGB in [0,1].
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import cv2
 import numpy as np
 
 from runtime.facts import DEPTH_INPUT_SIZE
+from runtime.pil_resize import resize_bilinear_pil
+
+Resample = Literal["pil_bilinear", "cv2_linear"]
 
 
 def preprocess_depth(
-    frame_rgb_uint8: np.ndarray, size_wh: tuple[int, int] = (DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE)
+    frame_rgb_uint8: np.ndarray,
+    size_wh: tuple[int, int] = (DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE),
+    *,
+    resample: Resample = "pil_bilinear",
 ) -> np.ndarray:
-    """(H,W,3) uint8 RGB frame -> (3,h,w) float32 RGB in [0,1] (384x384 by default), squashed with
-    cv2.INTER_LINEAR. `size_wh` lets a runtime take the size from a model's metadata instead.
+    """(H,W,3) uint8 RGB frame -> (3,h,w) float32 RGB in [0,1] (384x384 by default), squashed.
 
-    Note: the authors' Hugging Face path resized with PIL BILINEAR, which antialiases when shrinking;
-    cv2.INTER_LINEAR does not, so a large frame gives slightly sharper (not identical) input.
+    `size_wh` lets a runtime take the size from a model's metadata instead. `resample`: "pil_bilinear"
+    (default) is the authors' depth rule, equal to PIL.Image.resize(BILINEAR) in every pixel;
+    "cv2_linear" is cv2.INTER_LINEAR, the rule of the pose input (albumentations' Resize), for callers
+    that squash other inputs with this function.
     """
     frame = np.asarray(frame_rgb_uint8)
     if frame.ndim != 3 or frame.shape[2] != 3:
         raise ValueError(f"expected an (H,W,3) RGB frame, got shape {frame.shape}")
     if frame.dtype != np.uint8:
         raise ValueError(f"expected a uint8 frame, got {frame.dtype}")
-    resized = cv2.resize(frame, (int(size_wh[0]), int(size_wh[1])), interpolation=cv2.INTER_LINEAR)
+    size = (int(size_wh[0]), int(size_wh[1]))
+    if resample == "pil_bilinear":
+        resized = resize_bilinear_pil(frame, size)
+    elif resample == "cv2_linear":
+        resized = cv2.resize(frame, size, interpolation=cv2.INTER_LINEAR)
+    else:
+        raise ValueError(f"resample must be 'pil_bilinear' or 'cv2_linear', got {resample!r}")
     return np.ascontiguousarray(resized.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)

@@ -46,7 +46,7 @@ DEFAULT_THRESHOLD = 120.0 / 255.0  # keep pixels whose depth / per-image max >= 
 DEPTH_INPUT_SIZE = 384
 DEPTH_MEAN: tuple[float, float, float] = (0.5, 0.5, 0.5)
 DEPTH_STD: tuple[float, float, float] = (0.5, 0.5, 0.5)
-DEPTH_RESIZE = "bilinear squash to 384x384, no aspect preservation"
+DEPTH_RESIZE = "PIL BILINEAR squash to 384x384, antialiased when shrinking, horizontal pass first"
 
 # --- Detector (YOLOv7) ----------------------------------------------------------------------------
 DETECTOR_INPUT_SIZE = 640

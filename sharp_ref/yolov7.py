@@ -13,12 +13,16 @@ a level (anchor, y, x). In train mode it returns the raw levels (B, 3, ny, nx, 5
 
 from __future__ import annotations
 
+import copy
 import math
+import re
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from runtime.facts import H2O_OBJECTS
 
 VARIANTS: tuple[str, ...] = ("yolov7", "yolov7-tiny")
 FORMS: tuple[str, ...] = ("training", "deploy")
@@ -198,14 +202,14 @@ def decode_level(raw: torch.Tensor, anchor_grid: torch.Tensor, stride: int) -> t
 
     Same arithmetic as the official eval branch, written without in-place writes so it traces cleanly.
     """
-    b, na, ny, nx, no = raw.shape
+    _, na, ny, nx, _ = raw.shape
     y = raw.sigmoid()
     gy, gx = torch.meshgrid(torch.arange(ny, device=raw.device), torch.arange(nx, device=raw.device),
                             indexing="ij")
     grid = torch.stack((gx, gy), 2).view(1, 1, ny, nx, 2).to(raw.dtype)
     xy = (y[..., 0:2] * 2.0 - 0.5 + grid) * stride
     wh = (y[..., 2:4] * 2) ** 2 * anchor_grid.view(1, na, 1, 1, 2)
-    return torch.cat((xy, wh, y[..., 4:]), -1).view(b, -1, no)
+    return torch.cat((xy, wh, y[..., 4:]), -1).flatten(1, 3)
 
 
 class Detect(nn.Module):
@@ -230,8 +234,7 @@ class Detect(nn.Module):
         raw = []
         for i, x in enumerate(xs):
             x = self.level(i, x)
-            b, _, ny, nx = x.shape
-            raw.append(x.view(b, self.na, self.no, ny, nx).permute(0, 1, 3, 4, 2).contiguous())
+            raw.append(x.unflatten(1, (self.na, self.no)).permute(0, 1, 3, 4, 2).contiguous())
         if self.training:
             return raw
         return torch.cat([decode_level(r, self.anchor_grid[i], self.stride[i]) for i, r in enumerate(raw)], 1)
@@ -289,7 +292,7 @@ class YOLOv7(nn.Module):
         self.variant = variant
         self.nc = nc
         self.form = form
-        self.names = list(names) if names is not None else [f"class{i}" for i in range(nc)]
+        self.names = list(names) if names is not None else default_names(nc)
         self.model = nn.Sequential()
         self._sources: list[int | list[int]] = []
         needed: set[int] = set()
@@ -339,6 +342,31 @@ class YOLOv7(nn.Module):
     @property
     def is_fused(self) -> bool:
         return not any(isinstance(m, nn.BatchNorm2d) for m in self.modules())
+
+
+@torch.no_grad()
+def to_deploy(model: YOLOv7) -> YOLOv7:
+    """The deploy form (Detect head) of a training-form model: implicit layers folded into the head,
+    everything else unchanged, as the official reparameterisation notebook writes released weights."""
+    if model.form == "deploy":
+        return copy.deepcopy(model)
+    if model.head.fused or model.is_fused:
+        raise ValueError("to_deploy needs an unfused training-form model")
+    head = copy.deepcopy(model.head)
+    head.fuse()
+    anchors = model.head.anchor_grid.reshape(3, 3, 2).float()
+    deploy = build_yolov7(model.variant, model.nc, "deploy", anchors_px=anchors, names=model.names, seed=None)
+    sd = {k: v for k, v in model.state_dict().items() if not re.search(r"\.(ia|im)\.", k)}
+    prefix = f"model.{len(model.model) - 1}."
+    sd.update({prefix + k: v for k, v in head.state_dict().items() if not k.startswith(("ia.", "im."))})
+    deploy.load_state_dict(sd, strict=True)
+    return deploy.to(next(model.parameters()).dtype).eval()
+
+
+def default_names(nc: int) -> list[str]:
+    """H2O's objects for an 8-class detector (class i = object id i + 1), else class0, class1, ..."""
+    objects = list(H2O_OBJECTS[1:])
+    return objects if nc == len(objects) else [f"class{i}" for i in range(nc)]
 
 
 class _RowBuilder:
@@ -500,47 +528,54 @@ def calibration_images(size: int, seed: int = 0) -> torch.Tensor:
 
 
 @torch.no_grad()
-def init_untrained(model: YOLOv7, seed: int = 0, logit_std: float = 2.0, gain: float = 0.9) -> None:
+def init_untrained(model: YOLOv7, seed: int = 0, logit_std: float = 2.0, gain: float = 1.0,
+                   calibration_size: int = 192) -> None:
     """Deterministic weights whose outputs depend on the image without amplifying rounding noise.
 
-    Random nets with BN stats fitted to one input are chaotic: a new image moves the logits far and
-    fp32 noise becomes pixels. So every conv feeding a BN gets He-normal weights times `gain` < 1
-    (slightly contractive), each BN gets random but near-identity statistics (var in [0.5, 2], scale
-    in [0.8, 1.2]: folding them is still exercised), the head convs are rescaled so raw logits have
-    std `logit_std` on `calibration_images`, and the official bias priors go on top.
+    Random nets whose BN statistics are fitted per channel are chaotic (dividing by small fitted
+    variances): a new image moves the logits far and fp32 noise becomes pixels. So each conv feeding
+    a BN gets normal weights scaled to keep the variance through conv+act (times `gain`: below 1 the
+    signal fades under the biases and the output ignores the image); each BN subtracts the
+    per-channel mean it sees on `calibration_images` (else the DC part drowns the image) but gets a
+    random variance in [0.5, 2] and scale in [0.8, 1.2] (folding them is still exercised); the head
+    convs are rescaled so raw logits have std `logit_std`; the official bias priors go on top.
     """
     g = torch.Generator().manual_seed(seed)
 
     def uniform(n: int, lo: float, hi: float) -> torch.Tensor:
         return lo + (hi - lo) * torch.rand(n, generator=g)
 
-    def he(conv: nn.Conv2d, scale: float) -> None:
+    # E[act(x)^2] for x ~ N(0, 1): what keeps a conv+BN+act layer's output variance at its input's.
+    second_moment = 0.5046 if model.variant == "yolov7-tiny" else 0.3555  # LeakyReLU(0.1) / SiLU
+
+    def scaled_normal(conv: nn.Conv2d, scale: float) -> None:
         fan_in = conv.weight[0].numel()
-        conv.weight.copy_(torch.randn(conv.weight.shape, generator=g) * (scale * math.sqrt(2.0 / fan_in)))
+        conv.weight.copy_(torch.randn(conv.weight.shape, generator=g) * (scale / math.sqrt(fan_in * second_moment)))
 
-    def near_identity(bn: nn.BatchNorm2d) -> None:
+    def centre(bn: nn.BatchNorm2d, inputs: tuple[torch.Tensor]) -> None:
         n = bn.num_features
+        bn.running_mean.copy_(inputs[0].mean((0, 2, 3)))
         bn.running_var.copy_(uniform(n, 0.5, 2.0))
-        bn.running_mean.copy_(0.1 * torch.randn(n, generator=g))
-        sd = torch.sqrt(bn.running_var + bn.eps)
-        bn.weight.copy_(sd * uniform(n, 0.8, 1.2))
-        bn.bias.copy_(bn.weight * bn.running_mean / sd + 0.05 * torch.randn(n, generator=g))
+        bn.weight.copy_(torch.sqrt(bn.running_var + bn.eps) * uniform(n, 0.8, 1.2))
+        bn.bias.copy_(0.05 * torch.randn(n, generator=g))
 
+    bns = []
     for m in model.modules():
         if isinstance(m, Conv):
-            he(m.conv, gain)
-            near_identity(m.bn)
+            scaled_normal(m.conv, gain)
+            bns.append(m.bn)
         elif isinstance(m, RepConv):
             for branch in (m.rbr_dense, m.rbr_1x1):
-                he(branch[0], gain / math.sqrt(2.0))
-                near_identity(branch[1])
+                scaled_normal(branch[0], gain / math.sqrt(2.0))
+                bns.append(branch[1])
     head = model.head
     for conv in head.m:
         nn.init.zeros_(conv.bias)
     raw: list[torch.Tensor] = []
-    hooks = [conv.register_forward_hook(lambda _m, _i, out: raw.append(out)) for conv in head.m]
+    hooks = [bn.register_forward_pre_hook(centre) for bn in bns]  # fitted just before first use,
+    hooks += [conv.register_forward_hook(lambda _m, _i, out: raw.append(out)) for conv in head.m]  # so one pass
     model.eval()
-    model(calibration_images(256, seed))
+    model(calibration_images(calibration_size, seed))
     for h in hooks:
         h.remove()
     for conv, out in zip(head.m, raw):
