@@ -50,6 +50,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-depth", action="store_true",
                    help="run without a depth stage: the pose net sees the unmasked frame (the authors' t = 0)")
     p.add_argument("--threshold", type=float, default=None, help="masking threshold (default: the pose file's)")
+    p.add_argument("--object-rule", choices=("best", "authors"), default="best",
+                   help="which detection is the manipulated object: the highest-scoring one (default), or the "
+                   "SHARP authors' rule (the class whose weakest box is strongest)")
     p.add_argument("--fps", type=float, default=None, help="frame rate for timestamps of a frame folder (default 30)")
     p.add_argument("--force-aspect", action="store_true",
                    help="scale intrinsics per axis when the frames' aspect ratio differs from the calibration's")
@@ -85,17 +88,20 @@ def run(args: argparse.Namespace) -> int:
     if segments is None:
         SlidingWindows(args.window, args.stride)  # validates
     models = load_models(args.models, args.provider, args.threads, fused=args.fused, no_depth=args.no_depth,
-                         threshold=args.threshold)
+                         threshold=args.threshold, object_rule=args.object_rule)
     source = open_source(args.input, args.fps)
     camera = Camera(intrinsics, force_aspect=args.force_aspect)
-    first = getattr(source, "frame_size", None)
-    if first is not None:
-        camera.at(*first)  # an aspect mismatch is refused before anything is written
-    out_dir = prepare_output_dir(args.out)
+    try:
+        if source.frame_size is not None:
+            camera.at(*source.frame_size)  # an aspect mismatch is refused before anything is written
+        out_dir = prepare_output_dir(args.out)
+    except BaseException:
+        source.close()
+        raise
     config = RunConfig(models_dir=args.models, out_dir=out_dir, provider=args.provider, threads=args.threads,
                        fused=args.fused, no_depth=args.no_depth, render=args.render, window=args.window,
                        stride=args.stride, segments=segments, threshold=args.threshold,
-                       force_aspect=args.force_aspect,
+                       force_aspect=args.force_aspect, object_rule=args.object_rule,
                        progress=sys.stderr.isatty() if args.progress is None else args.progress)
     outputs = OutputSet(out_dir)
     try:
@@ -110,8 +116,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def quiet_native_logs() -> None:
+    """FFmpeg and OpenCV print their own lines (e.g. "moov atom not found") for bad files; our message says it."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+    import cv2
+
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except AttributeError:
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    quiet_native_logs()
     from calib.intrinsics import IntrinsicsError
     from runtime.outputs import OutputError
     from runtime.session import RuntimeModelError
@@ -120,8 +139,11 @@ def main(argv: list[str] | None = None) -> int:
 
     expected = (UsageError, IntrinsicsError, OutputError, RuntimeModelError, SourceError, SegmentsError)
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in old:
-        signal.signal(s, _raise_interrupted)
+    try:
+        for s in old:
+            signal.signal(s, _raise_interrupted)
+    except ValueError:  # not the main thread (an embedding application): keep its handlers
+        old = {}
     try:
         return run(args)
     except expected as e:

@@ -9,27 +9,34 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from runtime.depth_preprocess import preprocess_depth
 from runtime.session import RuntimeModelError, StageSession
 
 
-def to_unit_chw(frame_rgb: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
-    """(H,W,3) uint8 RGB -> (1,3,h,w) float32 in [0,1], squashed with cv2.INTER_LINEAR (no aspect kept).
-
-    The same rule as `runtime.depth_preprocess.preprocess_depth`, at a size taken from the metadata.
-    """
-    resized = cv2.resize(frame_rgb, tuple(int(v) for v in size_wh), interpolation=cv2.INTER_LINEAR)
-    return (np.ascontiguousarray(resized.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0))[None]
+def resample_rule(facts: dict) -> str:
+    """The resize a file says its net was fed: PIL's antialiased BILINEAR (the authors' depth input) or
+    cv2.INTER_LINEAR (their pose input, and what depth files exported before that note was added say)."""
+    return "pil_bilinear" if "PIL" in str(facts.get("resize", "")) else "cv2_linear"
 
 
-def _size_fact(stage: StageSession, facts: dict, key: str = "input_size") -> tuple[int, int]:
-    """(w, h) from facts [h, w], checked against the session's fixed input shape."""
+def to_unit_chw(frame_rgb: np.ndarray, size_wh: tuple[int, int], resample: str) -> np.ndarray:
+    """(H,W,3) uint8 RGB -> (1,3,h,w) float32 in [0,1], squashed to the metadata's size (no aspect kept)."""
+    return preprocess_depth(frame_rgb, size_wh, resample=resample)[None]
+
+
+def _size_fact(stage: StageSession, facts: dict, input_name: str, key: str = "input_size") -> tuple[int, int]:
+    """(w, h) from facts [h, w], checked against the graph's fixed input shape when it has one."""
     try:
         h, w = (int(v) for v in facts[key])
     except (KeyError, TypeError, ValueError):
         raise RuntimeModelError(f"{stage.path.name}: metadata facts lack a valid {key!r}") from None
+    shape = next((i.shape for i in stage.session.get_inputs() if i.name == input_name), None)
+    if shape is not None and all(isinstance(d, int) for d in shape[-2:]) and tuple(shape[-2:]) != (h, w):
+        raise RuntimeModelError(
+            f"{stage.path.name}: metadata says {key} {h}x{w} but input {input_name!r} is {shape[-2]}x{shape[-1]}"
+        )
     return w, h
 
 
@@ -53,7 +60,6 @@ class Hands:
     uv: np.ndarray  # (42,2) original-frame pixels
     z_mm: np.ndarray  # (42,)
     xyz_mm: np.ndarray  # (42,3) camera space
-    depth: np.ndarray | None = None  # the raw depth map the mask came from (fused graph / depth stage)
 
 
 def hands_from_outputs(out: dict[str, np.ndarray]) -> Hands:
@@ -64,7 +70,6 @@ def hands_from_outputs(out: dict[str, np.ndarray]) -> Hands:
         uv=out["uv"][0],
         z_mm=out["z"][0],
         xyz_mm=out["xyz"][0],
-        depth=out["depth"][0] if "depth" in out else None,
     )
 
 
@@ -73,11 +78,11 @@ class DepthModel:
 
     def __init__(self, stage: StageSession) -> None:
         self.stage = stage
-        self.size = _size_fact(stage, stage.facts)
-        self.default_threshold = float(stage.facts.get("default_threshold", float("nan")))
+        self.size = _size_fact(stage, stage.facts, "image")
+        self.resample = resample_rule(stage.facts)
 
     def __call__(self, frame_rgb: np.ndarray) -> np.ndarray:
-        depth = self.stage.run({"image": to_unit_chw(frame_rgb, self.size)})["depth"]
+        depth = self.stage.run({"image": to_unit_chw(frame_rgb, self.size, self.resample)})["depth"]
         return depth[:, None]
 
 
@@ -98,14 +103,15 @@ class PoseModel:
 
     def __init__(self, stage: StageSession, threshold: float | None = None) -> None:
         self.stage = stage
-        self.size = _size_fact(stage, stage.facts)
+        self.size = _size_fact(stage, stage.facts, "image")
         self.threshold = float(_fact(stage, stage.facts, "default_threshold") if threshold is None else threshold)
         self.joints = int(_fact(stage, stage.facts, "num_joints"))
+        self.resample = resample_rule(stage.facts)
 
     def __call__(self, frame_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray) -> Hands:
         h, w = frame_rgb.shape[:2]
         feeds = {
-            "image": to_unit_chw(frame_rgb, self.size),
+            "image": to_unit_chw(frame_rgb, self.size, self.resample),
             "depth": np.asarray(depth, np.float32),
             **camera_inputs(K, (w, h)),
             "threshold": np.array([self.threshold], np.float32),
@@ -120,15 +126,17 @@ class FusedFrameModel:
         self.stage = stage
         depth_facts = _fact(stage, stage.facts, "depth")
         pose_facts = _fact(stage, stage.facts, "pose")
-        self.depth_size = _size_fact(stage, depth_facts)
-        self.size = _size_fact(stage, pose_facts)
+        self.depth_size = _size_fact(stage, depth_facts, "image_depth")
+        self.size = _size_fact(stage, pose_facts, "image")
         self.threshold = float(pose_facts["default_threshold"] if threshold is None else threshold)
+        self.depth_resample = resample_rule(depth_facts)
+        self.resample = resample_rule(pose_facts)
 
     def __call__(self, frame_rgb: np.ndarray, K: np.ndarray) -> Hands:
         h, w = frame_rgb.shape[:2]
         feeds = {
-            "image_depth": to_unit_chw(frame_rgb, self.depth_size),
-            "image": to_unit_chw(frame_rgb, self.size),
+            "image_depth": to_unit_chw(frame_rgb, self.depth_size, self.depth_resample),
+            "image": to_unit_chw(frame_rgb, self.size, self.resample),
             **camera_inputs(K, (w, h)),
             "threshold": np.array([self.threshold], np.float32),
         }
@@ -138,39 +146,56 @@ class FusedFrameModel:
 @dataclass
 class DetectedObject:
     box_xyxy: np.ndarray  # (4,) original-frame pixels
-    object_id: int  # H2O object id, 1..8 (0 is never reported: no object is None)
+    object_id: int  # H2O object id = detector class + 1 (never 0: no object is None)
     name: str
     score: float
 
 
-class DetectorModel:
-    """YOLOv7: a frame -> the manipulated object (or None), with letterbox, NMS and the authors' choice rule.
+OBJECT_RULES = ("best", "authors")  # highest score after NMS / the SHARP authors' file-reading rule
 
-    The geometry and selection helpers live in `runtime.detection`; this class only wires them to the session.
+
+class DetectorModel:
+    """YOLOv7: a frame -> the manipulated object (or None): letterbox, NMS, box back to the frame, choice.
+
+    The geometry and selection live in `runtime.detection` (shared with the reference); thresholds, input
+    size, pad value and class names come from the file's metadata.
     """
 
-    def __init__(self, stage: StageSession) -> None:
+    def __init__(self, stage: StageSession, rule: str = "best") -> None:
         from runtime import detection
 
+        if rule not in OBJECT_RULES:
+            raise RuntimeModelError(f"unknown object rule {rule!r}; choose from {', '.join(OBJECT_RULES)}")
         self.detection = detection
         self.stage = stage
-        self.size = _size_fact(stage, stage.facts)
+        w, h = _size_fact(stage, stage.facts, "images")
+        if w != h:
+            raise RuntimeModelError(f"{stage.path.name}: the detector input must be square, metadata says {w}x{h}")
+        self.size = w
         self.pad_value = int(_fact(stage, stage.facts, "letterbox_pad_value"))
         self.conf = float(_fact(stage, stage.facts, "conf_threshold"))
         self.iou = float(_fact(stage, stage.facts, "iou_threshold"))
-        self.object_names = list(_fact(stage, stage.facts, "object_names"))
+        object_names = list(_fact(stage, stage.facts, "object_names"))
+        class_names = list(stage.facts.get("class_names", object_names[1:]))
+        # object id = class + 1; named as the detector's classes (H2O's names for an H2O detector)
+        self.names = ["background", *class_names]
+        self.choose = detection.choose_manipulated_object if rule == "best" else detection.authors_choice
+        # detector_nms.onnx takes the thresholds as inputs too; NMS is still done here, on `predictions`
+        inputs = {i.name for i in stage.session.get_inputs()}
+        self.extra_feeds = {name: np.array([value], np.float32) for name, value in
+                            (("conf_threshold", self.conf), ("iou_threshold", self.iou)) if name in inputs}
 
     def __call__(self, frame_rgb: np.ndarray) -> DetectedObject | None:
         d = self.detection
-        image, geometry = d.letterbox(frame_rgb, self.size, self.pad_value)
-        predictions = self.stage.run({"images": image})["predictions"][0]
-        detections = d.postprocess(predictions, geometry, self.conf, self.iou)
-        chosen = d.choose_object(detections)
-        if chosen is None:
+        image, box = d.letterbox(frame_rgb, self.size, self.pad_value)
+        predictions = self.stage.session.run(["predictions"], {"images": d.to_input(image), **self.extra_feeds})[0]
+        (detections,) = d.detect_postprocess(predictions, [box], self.conf, self.iou)
+        chosen = self.choose(detections)
+        if chosen.object_id == 0:
             return None
-        object_id = int(chosen.class_index) + 1
-        name = self.object_names[object_id] if 0 <= object_id < len(self.object_names) else f"object {object_id}"
-        return DetectedObject(np.asarray(chosen.box_xyxy, np.float32), object_id, name, float(chosen.score))
+        i = chosen.object_id
+        name = self.names[i] if i < len(self.names) else f"object{i}"
+        return DetectedObject(np.asarray(chosen.box, np.float32), i, name, float(chosen.score))
 
 
 @dataclass

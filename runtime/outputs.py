@@ -120,7 +120,10 @@ class OutputSet:
         self._handles.clear()
 
     def commit(self, order: tuple[str, ...] | None = None) -> list[Path]:
-        """Rename every temporary to its final name (summary last, as the marker of a complete run)."""
+        """Rename every temporary to its final name (summary last, as the marker of a complete run).
+
+        Final names this run did not write are removed, so the folder never mixes two runs' outputs.
+        """
         self._close_handles(sync=True)
         names = list(order or ())
         names += [n for n in self._temps if n not in names and n != SUMMARY_NAME]
@@ -133,6 +136,9 @@ class OutputSet:
             final = self.out_dir / name
             os.replace(self._temps.pop(name), final)
             done.append(final)
+        for name in FINAL_NAMES:  # e.g. annotated.mp4 of an earlier --render run: not this run's
+            if self.out_dir / name not in done:
+                (self.out_dir / name).unlink(missing_ok=True)
         return done
 
     def discard(self) -> None:

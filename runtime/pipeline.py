@@ -48,6 +48,7 @@ class RunConfig:
     threshold: float | None = None  # None: the pose file's default
     force_aspect: bool = False
     progress: bool = False
+    object_rule: str = "best"
 
 
 class LatencyStats:
@@ -95,7 +96,7 @@ class StageModels:
 
 
 def load_models(models_dir: Path, provider: str = "cpu", threads: int | None = None, fused: bool = False,
-                no_depth: bool = False, threshold: float | None = None) -> StageModels:
+                no_depth: bool = False, threshold: float | None = None, object_rule: str = "best") -> StageModels:
     """Open and check every stage the run needs; raises RuntimeModelError naming the first problem."""
     models_dir = Path(models_dir)
     threads = available_cpus() if threads is None else threads
@@ -140,7 +141,7 @@ def load_models(models_dir: Path, provider: str = "cpu", threads: int | None = N
         )
     if "detector" in have:
         sessions["detector"] = open_("detector")
-        detector = DetectorModel(sessions["detector"])
+        detector = DetectorModel(sessions["detector"], object_rule)
     else:
         notes.append("no detector stage in the models folder: no object, object label 0 in every frame vector")
     return StageModels(sessions=sessions, action=action, pose=pose, depth=depth, fused=frame,
@@ -346,9 +347,13 @@ class Pipeline:
             "models_dir": str(cfg.models_dir),
             "untrained": any(untrained.values()),
             "untrained_stages": sorted(s for s, u in untrained.items() if u),
-            "stages": {"frame": frame_stage, "detector": "detector.onnx" if m.detector else None,
+            "stages": {"frame": frame_stage,
+                       "detector": f"{sessions['detector'].path.name} (object rule: {cfg.object_rule})"
+                       if m.detector else None,
                        "action": "action.onnx"},
             "threshold": (m.fused or m.pose).threshold,
+            "resize": {"depth": m.fused.depth_resample if m.fused else (m.depth.resample if m.depth else None),
+                       "pose": (m.fused or m.pose).resample},
             "input": source.describe(),
             "frame_sizes": [list(s) for s in frame_sizes],
             "intrinsics": {f"{w}x{h}": self.camera.at(w, h).to_dict() for w, h in frame_sizes},

@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,18 +39,21 @@ class RuntimeModelError(Exception):
 
 
 # --- threads ---------------------------------------------------------------------------------------
-def _cgroup_cpu_limit() -> float | None:
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+
+
+def cgroup_cpu_limit(root: Path = CGROUP_ROOT) -> float | None:
     """CPUs allowed by the cgroup quota (v2 cpu.max or v1 cfs quota/period), or None when unlimited."""
     try:
-        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        quota, period = (root / "cpu.max").read_text().split()[:2]
         if quota != "max" and float(period) > 0:
             return float(quota) / float(period)
         return None
     except (OSError, ValueError):
         pass
     try:
-        quota_us = float(Path("/sys/fs/cgroup/cpu/cpu.cfs_quota_us").read_text())
-        period_us = float(Path("/sys/fs/cgroup/cpu/cpu.cfs_period_us").read_text())
+        quota_us = float((root / "cpu" / "cpu.cfs_quota_us").read_text())
+        period_us = float((root / "cpu" / "cpu.cfs_period_us").read_text())
         if quota_us > 0 and period_us > 0:
             return quota_us / period_us
     except (OSError, ValueError):
@@ -57,7 +61,7 @@ def _cgroup_cpu_limit() -> float | None:
     return None
 
 
-def available_cpus() -> int:
+def available_cpus(cgroup_root: Path = CGROUP_ROOT) -> int:
     """CPUs this process may actually use: its affinity mask, capped by a cgroup CPU quota (at least 1).
 
     os.cpu_count() reports the host's cores, which in a container or under taskset oversubscribes.
@@ -66,7 +70,7 @@ def available_cpus() -> int:
         cpus = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cpus = os.cpu_count() or 1
-    limit = _cgroup_cpu_limit()
+    limit = cgroup_cpu_limit(cgroup_root)
     if limit is not None:
         cpus = min(cpus, max(1, math.ceil(limit)))
     return max(1, cpus)
@@ -98,7 +102,9 @@ class Manifest:
     doc: dict
 
     def entry_for_stage(self, stage: str) -> dict | None:
-        found = [e for e in self.entries.values() if e.get("stage") == stage]
+        """`<stage>.onnx` when listed (detector.onnx, not a variant such as detector_nms.onnx), else the first."""
+        found = sorted((e for e in self.entries.values() if e.get("stage") == stage),
+                       key=lambda e: (e.get("file") != f"{stage}.onnx", str(e.get("file"))))
         return found[0] if found else None
 
 
@@ -243,7 +249,9 @@ def open_stage(models_dir: Path, stage: str, manifest: Manifest, provider: str, 
     entry = _check_manifest_entry(path, stage, manifest.entries.get(name), digest)
     providers = provider_list(provider)
     try:
-        sess = ort.InferenceSession(str(path), session_options(threads), providers=providers)
+        with warnings.catch_warnings():  # an unusable provider is reported below, as an error
+            warnings.simplefilter("ignore")
+            sess = ort.InferenceSession(str(path), session_options(threads), providers=providers)
     except RuntimeModelError:
         raise
     except Exception as e:  # onnxruntime raises several private exception types
