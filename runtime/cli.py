@@ -46,6 +46,10 @@ def parser() -> argparse.ArgumentParser:
                    "(id path [action_label] start_act end_act start_frame end_frame) or a start,end CSV (inclusive)")
     p.add_argument("--window", type=int, default=DEFAULT_WINDOW, help=f"sliding window in frames (default {DEFAULT_WINDOW})")
     p.add_argument("--stride", type=int, default=DEFAULT_STRIDE, help=f"sliding stride in frames (default {DEFAULT_STRIDE})")
+    p.add_argument("--every", type=int, default=1,
+                   help="light mode: run depth, pose and detector on every K-th frame, hold the rest (default 1)")
+    p.add_argument("--action-only", action="store_true",
+                   help="light mode: run the per-frame networks only on the frames action windows sample")
     p.add_argument("--fused", action="store_true", help="use the fused frame.onnx (depth + mask + pose in one graph)")
     p.add_argument("--no-depth", action="store_true",
                    help="run without a depth stage: the pose net sees the unmasked frame (the authors' t = 0)")
@@ -81,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if args.fused and args.no_depth:
         raise UsageError("--fused and --no-depth exclude each other (the fused graph always masks)")
+    if args.every < 1:
+        raise UsageError(f"--every must be at least 1, got {args.every}")
     if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
         raise UsageError(f"--threshold must be in [0, 1], got {args.threshold}")
     intrinsics = Intrinsics.from_json(args.intrinsics)
@@ -102,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
                        fused=args.fused, no_depth=args.no_depth, render=args.render, window=args.window,
                        stride=args.stride, segments=segments, threshold=args.threshold,
                        force_aspect=args.force_aspect, object_rule=args.object_rule,
+                       every=args.every, action_only=args.action_only,
                        progress=sys.stderr.isatty() if args.progress is None else args.progress)
     outputs = OutputSet(out_dir)
     try:

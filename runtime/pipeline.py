@@ -20,6 +20,7 @@ import onnxruntime as ort
 from calib.intrinsics import Intrinsics
 from runtime.facts import FRAME_VECTOR_LAYOUT, HANDS, JOINTS_PER_HAND
 from runtime.frame_vector import frame_vector, sample_indices
+from runtime.light import FrameSchedule
 from runtime.models import (
     ActionModel, ActionResult, DepthModel, DetectedObject, DetectorModel, FusedFrameModel, Hands, PoseModel,
     no_depth,
@@ -49,6 +50,8 @@ class RunConfig:
     force_aspect: bool = False
     progress: bool = False
     object_rule: str = "best"
+    every: int = 1  # light mode: run the per-frame networks on every K-th frame, hold the rest
+    action_only: bool = False  # light mode: run them only on frames an action window samples
 
 
 class LatencyStats:
@@ -270,6 +273,11 @@ class Pipeline:
         scheduler = FixedSegments(cfg.segments) if cfg.segments is not None else SlidingWindows(cfg.window, cfg.stride)
         mode = "segments" if cfg.segments is not None else "window"
         progress = Progress(source.frame_count, enabled=cfg.progress)
+        schedule = FrameSchedule(cfg.every, cfg.action_only, clip_length=self.models.action.clip_length,
+                                 window=cfg.window, stride=cfg.stride, segments=cfg.segments,
+                                 frame_count=source.frame_count)
+        held: tuple[Hands, DetectedObject | None, int] | None = None
+        self.computed = 0
         sizes: set[tuple[int, int]] = set()
         n = 0
         started = time.perf_counter()
@@ -281,14 +289,22 @@ class Pipeline:
                 h, w = frame.rgb.shape[:2]
                 sizes.add((w, h))
                 cam = self.camera.at(w, h)
-                K = cam.matrix()
-                hands = self.hands(frame.rgb, K)
-                obj = self._timed("detector", self.models.detector, frame.rgb) if self.models.detector else None
+                if held is None or schedule.compute(frame.index, first=held is None):
+                    K = cam.matrix()
+                    hands = self.hands(frame.rgb, K)
+                    obj = self._timed("detector", self.models.detector, frame.rgb) if self.models.detector else None
+                    held = (hands, obj, frame.index)
+                    self.computed += 1
+                hands, obj, held_from = held
                 xyz = undistorted_xyz(hands, cam)
                 self.vectors[frame.index] = frame_vector(
                     hands.uv, hands.z_mm, (w, h), None if obj is None else obj.box_xyxy,
                     0 if obj is None else obj.object_id)
-                frames_out.write(frame_record(frame.index, frame.timestamp, hands, xyz, obj))
+                record = frame_record(frame.index, frame.timestamp, hands, xyz, obj)
+                if held_from != frame.index:
+                    record["held_from"] = held_from
+                record["held"] = held_from != frame.index
+                frames_out.write(record)
                 for seg in scheduler.add(frame.index):
                     self._emit(seg, actions_out, mode, truncated=False)
                 if video is not None:
@@ -314,6 +330,7 @@ class Pipeline:
 
             raise SourceError(f"{source.description}: no frames could be read")
         summary = self.summary(source, n, wall, sizes, scheduler, video)
+        summary["light_mode"] = {**schedule.describe(), "frames_computed": self.computed, "frames_held": n - self.computed}
         outputs.write_json(SUMMARY_NAME, summary)
         return summary
 
