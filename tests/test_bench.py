@@ -1,0 +1,71 @@
+"""sharp-bench: the report's fields, the GEMM-peak graph, the chart, and clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from runtime.bench import main
+from runtime.gemm_peak import matmul_model
+from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, tiny_models
+
+
+def test_hand_encoded_matmul_model_is_valid_and_correct():
+    import onnx
+
+    onnx.checker.check_model(onnx.load_from_string(matmul_model(8)))
+    sess = ort.InferenceSession(matmul_model(8), providers=["CPUExecutionProvider"])
+    a, b = np.random.default_rng(0).standard_normal((2, 8, 8), dtype=np.float32)
+    assert np.allclose(sess.run(None, {"A": a, "B": b})[0], a @ b, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bench")
+    rc = main(["--models", str(tiny_models().models_dir), "--runs", "3", "--warmup", "1", "--compare-torch",
+               "--stages", "pose,action", "--video", str(SAMPLE_VIDEO), "--intrinsics", str(SAMPLE_CAM),
+               "--out", str(d / "report.json"), "--plot", str(d / "report.png")])
+    assert rc == 0
+    return json.loads((d / "report.json").read_text()), d
+
+
+def test_report_has_every_figure_with_its_limit(report):
+    rep, _ = report
+    assert rep["gemm_peak"]["gflops_best"] > 1.0 and rep["machine"]["threads"] >= 1
+    rows = {r["stage"]: r for r in rep["stages"]}
+    assert set(rows) == {"pose", "action"}
+    for r in rows.values():
+        assert r["runs"] >= 3 and 0 < r["min_ms"] <= r["median_ms"] <= r["p95_ms"]
+        assert r["items_per_s"] == pytest.approx(1000.0 / r["median_ms"])
+        assert r["gflops_per_item"] > 0 and r["achieved_gflops"] > 0 and 0 < r["fraction_of_gemm_peak"]
+        assert r["peak_rss_mb"] is None or r["peak_rss_mb"] > 10
+    action = rows["action"]  # the tiny fixture's action stage is the real transformer: 8.87 MFLOPs a clip
+    assert action["gflops_per_item"] == pytest.approx(0.00887, abs=1e-4)
+    assert action["torch"]["median_ms"] > 0 and action["ort_speedup_vs_torch"] > 0
+
+
+def test_end_to_end_overhead_is_measured(report):
+    rep, _ = report
+    e2e = rep["end_to_end"]
+    assert e2e["frames"] == 32
+    assert e2e["sum_of_stages_ms_per_frame"] < e2e["wall_ms_per_frame"]
+    assert 0 < e2e["overhead_fraction"] < 1
+    assert set(e2e["stages_ms_per_frame"]) >= {"pose", "depth"}
+
+
+def test_chart_is_a_png(report):
+    _, d = report
+    img = cv2.imread(str(d / "report.png"))
+    assert img is not None and img.shape[1] == 900
+
+
+def test_unknown_stage_and_missing_models_are_clear_errors(tmp_path, capsys):
+    assert main(["--models", str(tiny_models().models_dir), "--stages", "nope"]) == 1
+    assert "no nope stage" in capsys.readouterr().err
+    assert main(["--models", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "sharp-bench: error:" in err and "Traceback" not in err
