@@ -14,12 +14,13 @@ import json
 import math
 import numbers
 import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from runtime.atomic import atomic_write_text
 
 REQUIRED_KEYS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "width", "height")
 OPTIONAL_KEYS: tuple[str, ...] = ("skew", "dist")
@@ -197,17 +198,7 @@ class Intrinsics:
         if path.is_dir():
             raise IntrinsicsError("is a folder; give the output a file name such as cam.json", path)
         text = json.dumps(self.to_dict(), indent=2) + "\n"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # A fresh name opened exclusively (not mkstemp, whose 0600 mode would stick after the rename).
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(tmp, "x", encoding="utf-8") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write_text(path, text)
 
     # --- resolution -------------------------------------------------------------------------------
     def scaled_to(self, width: int, height: int, force: bool = False) -> "Intrinsics":

@@ -43,8 +43,7 @@ def count_flops(model: onnx.ModelProto, batch: int = 1, sizes: dict[str, int] | 
     for node in model.graph.node:
         try:
             if node.op_type in ("Conv", "ConvTranspose"):
-                w = shapes[node.input[1]]
-                group = next((a.i for a in node.attribute if a.name == "group"), 1)
+                w = shapes[node.input[1]]  # (out, in/groups, k...) or (in, out/groups, k...): groups are in it
                 if node.op_type == "Conv":
                     out = shapes[node.output[0]]
                     macs = math.prod(out) * (w[1] * math.prod(w[2:]))
@@ -52,14 +51,12 @@ def count_flops(model: onnx.ModelProto, batch: int = 1, sizes: dict[str, int] | 
                     x = shapes[node.input[0]]
                     macs = math.prod(x) * (w[1] * math.prod(w[2:]))
                 total += 2 * macs
-                del group  # per-group channel counts are already in the weight shape
             elif node.op_type in ("MatMul", "Gemm"):
-                a, b = shapes[node.input[0]], shapes[node.input[1]]
+                a = shapes[node.input[0]]
                 out = shapes[node.output[0]]
                 trans_a = next((x.i for x in node.attribute if x.name == "transA"), 0)
                 k = a[-2] if (node.op_type == "Gemm" and trans_a) else a[-1]
                 total += 2 * math.prod(out) * k
-                del b
         except KeyError:
             continue  # a shape inference could not resolve: skip rather than guess
     return total

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import sys
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +17,7 @@ from onnx import TensorProto, helper
 from export.flops import count_flops
 from export.stage import ExportStage
 from runtime import contract as C
+from runtime.atomic import atomic_write_bytes
 from runtime.facts import stage_facts
 
 OPSET = 17
@@ -210,22 +209,6 @@ def parity(model_bytes: bytes, stage: ExportStage) -> tuple[dict[str, float], li
         if not ok:
             bad.append(t.name)
     return diffs, bad
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, then rename: no half-written file under `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def export_stage(stage: ExportStage, out_dir: Path, *, log=print, variant=None) -> ExportResult:

@@ -21,6 +21,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
+from runtime.atomic import atomic_write_bytes, atomic_write_text
 from runtime.gemm_peak import measure_gemm_peak
 from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
 
@@ -119,12 +120,6 @@ def compare_torch(stage: StageSession, feeds: dict[str, np.ndarray], threads: in
     return summarise(time_calls(fn, warmup, runs, min_seconds), next(iter(feeds.values())).shape[0])
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -217,9 +212,7 @@ def plot(report: dict, path: Path) -> None:
     ok, png = cv2.imencode(".png", img)
     if not ok:
         raise OSError("could not encode the chart as PNG")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(png.tobytes())
-    os.replace(tmp, path)  # never a half-written chart under the final name
+    atomic_write_bytes(path, png.tobytes())
 
 
 def parser() -> argparse.ArgumentParser:

@@ -1,7 +1,5 @@
 """Loading the authors' and torchvision's checkpoint formats, and clear refusals of bad files."""
 
-import io
-import pickle
 from collections import OrderedDict
 
 import pytest

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest

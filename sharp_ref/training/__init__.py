@@ -9,9 +9,7 @@ torch is imported inside the functions that need it, so the ONNX evaluation path
 from __future__ import annotations
 
 import json
-import os
 import random
-import secrets
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +18,8 @@ if TYPE_CHECKING:
     import torch
 
 import numpy as np
+
+from runtime.atomic import atomic_path, atomic_write_text  # noqa: F401 (re-exported for training modules)
 
 BEST_NAME = "checkpoint_best.pth"
 LAST_NAME = "last.pth"
@@ -58,37 +58,13 @@ def set_lr(optimizer: "torch.optim.Optimizer", lr: float) -> None:
         group["lr"] = lr
 
 
-def _tmp_beside(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-
-
 def atomic_save(obj: Any, path: str | Path) -> Path:
     """torch.save to a temporary name in the same folder, then rename: a crash never leaves half a file."""
     import torch
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_beside(path)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
-
-
-def atomic_write_text(text: str, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_beside(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def save_best(model: "torch.nn.Module", out: Path) -> Path:
@@ -152,7 +128,7 @@ class MetricsLog:
         if truncate_after_epoch is not None and path.exists():
             keep = [line for line in path.read_text().splitlines()
                     if line.strip() and json.loads(line).get("epoch", -1) <= truncate_after_epoch]
-            atomic_write_text("".join(k + "\n" for k in keep), path)
+            atomic_write_text(path, "".join(k + "\n" for k in keep))
         elif truncate_after_epoch is None:
             path.write_text("")
 

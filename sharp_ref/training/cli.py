@@ -205,7 +205,7 @@ def eval_main(argv: list[str] | None = None) -> int:
                 result = ev.evaluate_action_torch(root, clips, args.weights, **kw)
         text = json.dumps(result, indent=2, sort_keys=True)
         if args.json:
-            atomic_write_text(text + "\n", args.json)
+            atomic_write_text(args.json, text + "\n")
         print(text)
         return 0
 

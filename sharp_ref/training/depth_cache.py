@@ -10,14 +10,14 @@ through the torch reference. Each PNG is written to a temporary name and renamed
 from __future__ import annotations
 
 import argparse
-import os
-import secrets
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from runtime.atomic import atomic_path
 
 from runtime.depth_preprocess import preprocess_depth
 from sharp_ref import h2o
@@ -63,15 +63,9 @@ def frames_to_do(root: Path, splits: list[str], split_dir: Path | None) -> list[
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.png")
-    try:
+    with atomic_path(path, suffix=".png") as tmp:  # cv2 picks the encoder from the suffix
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"{path}: could not write the PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def cache_depth(root: Path, frames: list[h2o.PoseFrame], depth: DepthFn, batch_size: int = 1,

@@ -200,7 +200,7 @@ def write_submission(predictions: dict[int, int], path: Path) -> Path:
     if path.is_dir():
         path = path / SUBMISSION_NAME
     content = {"modality": SUBMISSION_MODALITY, **{str(k): int(v) + 1 for k, v in sorted(predictions.items())}}
-    return atomic_write_text(json.dumps(content), path)
+    return atomic_write_text(path, json.dumps(content))
 
 
 def evaluate_action_torch(root: Path, clips: list[h2o.ActionClip], weights: Path, pose_source: str = "gt",
