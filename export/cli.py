@@ -38,6 +38,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--detector-nms", action="store_true", help="also put NMS in the detector graph")
     p.add_argument("--frame", action="store_true", help="also write the fused per-frame graph frame.onnx")
     p.add_argument("--no-simplify", action="store_true", help="skip onnxsim")
+    from calib.quant_data import DEFAULT_FRAMES, HELD_OUT_EVERY
+
+    v = p.add_argument_group("reduced-precision variants (written under the same names into --out)")
+    v.add_argument("--precision", choices=["fp32", "fp16"], default="fp32",
+                   help="fp16: for GPUs; I/O, pre/post-processing, normalisations and reductions stay fp32")
+    v.add_argument("--quantize", choices=["int8"], help="int8: static QDQ, per-channel, for CPUs (needs --calib-data)")
+    v.add_argument("--calib-data", type=Path, help="video file or image folder to calibrate and measure drift on")
+    v.add_argument("--calib-frames", type=int, default=DEFAULT_FRAMES,
+                   help=f"frames sampled evenly from --calib-data (default {DEFAULT_FRAMES}); every "
+                   f"{HELD_OUT_EVERY}th is held out of calibration to measure the drift on")
+    v.add_argument("--calib-depth", type=Path,
+                   help="fp32 depth.onnx whose maps feed pose calibration when depth is not exported in this run")
+    v.add_argument("--intrinsics", type=Path, help="cam.json of the --calib-data camera (default: H2O cam4)")
+    v.add_argument("--force-variant", action="store_true",
+                   help="write a variant even when its drift from fp32 is beyond the bounds (recorded as forced)")
     return p
 
 
@@ -55,22 +70,48 @@ def selected_stages(args: argparse.Namespace) -> list[str]:
     return names
 
 
+def variant_plan(args: argparse.Namespace, names: list[str]):
+    """The VariantPlan for --precision fp16 / --quantize int8, or None for a plain fp32 export."""
+    if args.quantize and args.precision != "fp32":
+        raise SystemExit("sharp-export: choose one of --precision fp16 and --quantize int8")
+    precision = args.quantize or args.precision
+    if precision == "fp32":
+        return None
+    if args.calib_data is None:
+        raise SystemExit(f"sharp-export: a {precision} variant needs --calib-data VIDEO_OR_FOLDER "
+                         "(frames to calibrate on and to measure its drift from fp32)")
+    from calib.quant_data import camera, load_calibration_frames
+    from export.variants import VariantPlan
+
+    frames = load_calibration_frames(args.calib_data, args.calib_frames)
+    print(f"{precision}: {len(frames.calibration)} calibration and {len(frames.held_out)} drift frame(s) "
+          f"from {args.calib_data}")
+    depth = None if "depth" in names else args.calib_depth
+    return VariantPlan(precision, frames, camera(args.intrinsics, frames.frame_size), force=args.force_variant,
+                       depth_model=depth)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     names = selected_stages(args)
+    from calib.intrinsics import IntrinsicsError
+    from calib.quant_data import CalibrationDataError
     from export.writer import ExportError, export_stage, write_manifest
     from sharp_ref.checkpoints import CheckpointError
 
     results = []
     try:
+        plan = variant_plan(args, names)
+        if plan is not None:  # upstream fp32 graphs feed downstream calibration: depth, pose, then action
+            names.sort(key=list(STAGE_BUILDERS).index)
         for name in names:
             module, func = STAGE_BUILDERS[name].split(":")
             build = getattr(importlib.import_module(module), func)
             for stage in build(args):
                 if args.no_simplify:
                     stage.simplify = False
-                results.append(export_stage(stage, args.out))
-    except (CheckpointError, ExportError, OSError) as e:
+                results.append(export_stage(stage, args.out, variant=plan))
+    except (CheckpointError, ExportError, OSError, CalibrationDataError, IntrinsicsError) as e:
         print(f"sharp-export: error: {e}", file=sys.stderr)
         if results:
             write_manifest(args.out, results)

@@ -21,7 +21,6 @@ from runtime.atomic import atomic_write_bytes
 from runtime.facts import stage_facts
 
 OPSET = 17
-META_PRECISION = "sharp.precision"  # "fp32", "fp16" or "int8" (export.variants)
 
 _ONNX_DTYPES = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64, "float16": TensorProto.FLOAT16}
 
@@ -154,7 +153,7 @@ def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str, precis
         C.META_IO: C.encode(c.as_dict()),
         "sharp.source": stage.source,
         "sharp.simplify": simplify_note,
-        META_PRECISION: precision,
+        C.META_PRECISION: precision,
     }
     del model.metadata_props[:]
     for k, v in meta.items():

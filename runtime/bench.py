@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from runtime import contract as C
 from runtime.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
 from runtime.atomic import atomic_write_bytes, atomic_write_text
 from runtime.gemm_peak import measure_gemm_peak
@@ -103,7 +104,7 @@ def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, thre
     hwm = _read_hwm_kb()
     row = {"stage": stage_name, "file": stage.path.name, "batch": batch, **summarise(times, batch),
            "peak_rss_mb": hwm / 1024 if (hwm is not None and reset) else None,
-           "precision": stage.metadata.get("sharp.precision", "fp32"), "untrained": stage.untrained,
+           "precision": stage.metadata.get(C.META_PRECISION, "fp32"), "untrained": stage.untrained,
            "providers": stage.providers}
     flops = stage.manifest_entry.get("flops_per_item")
     if flops:

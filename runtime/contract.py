@@ -125,6 +125,7 @@ META_UNTRAINED = "sharp.untrained"  # "true" / "false"
 META_FACTS = "sharp.facts"  # JSON: the stage's constants (normalisation, sizes, thresholds, names, layout)
 META_VERSIONS = "sharp.versions"  # JSON: torch / onnx / sharp-edge versions used to export
 META_IO = "sharp.io"  # JSON: the contract's inputs and outputs
+META_PRECISION = "sharp.precision"  # "fp32", "fp16" or "int8" (variants from export.variants)
 UNTRAINED = "untrained"
 REQUIRED_META = (META_STAGE, META_CONTRACT, META_WEIGHTS, META_UNTRAINED, META_FACTS, META_VERSIONS, META_IO)
 

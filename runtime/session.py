@@ -163,6 +163,7 @@ class StageSession:
             "contract_version": self.metadata.get(C.META_CONTRACT),
             "weights": self.metadata.get(C.META_WEIGHTS),
             "untrained": self.untrained,
+            "precision": self.metadata.get(C.META_PRECISION, "fp32"),
             "providers": self.providers,
         }
 
