@@ -23,7 +23,7 @@ import onnxruntime as ort
 from runtime import contract as C
 from runtime.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
 from runtime.atomic import atomic_write_bytes, atomic_write_text
-from runtime.gemm_peak import measure_gemm_peak
+from runtime.gemm_peak import SIZES, measure_gemm_peak
 from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
 
 STAGE_ORDER = ("depth", "pose", "detector", "action", "frame")
@@ -113,11 +113,11 @@ def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, thre
     return row, stage
 
 
-def compare_torch(stage: StageSession, feeds: dict[str, np.ndarray], threads: int, warmup: int, runs: int,
+def compare_torch(stage: str, facts: dict, feeds: dict[str, np.ndarray], threads: int, warmup: int, runs: int,
                   min_seconds: float) -> dict:
     """Time the torch reference of this stage on the same inputs (needs the export extra)."""
     ref = importlib.import_module("sharp_ref.bench_torch")
-    fn = ref.reference_call(stage.stage, stage.facts, feeds, threads)
+    fn = ref.reference_call(stage, facts, feeds, threads)
     return summarise(time_calls(fn, warmup, runs, min_seconds), next(iter(feeds.values())).shape[0])
 
 
@@ -140,21 +140,24 @@ def run_bench(args: argparse.Namespace) -> dict:
     missing = [s for s in stages if s not in have]
     if missing:
         raise RuntimeModelError(f"{models_dir}: no {', '.join(missing)} stage in {manifest.path.name}")
-    peak = measure_gemm_peak(threads, providers=None)
-    rows = []
-    for name in stages:
+    peak = measure_gemm_peak(threads, sizes=(256,) if args.quick_peak else SIZES)
+    rows, torch_jobs = [], []
+    for name in stages:  # every onnxruntime stage first, so torch's memory never counts in their peaks
         row, stage = bench_stage(models_dir, name, manifest, args.provider, threads, args.batch, args.warmup,
                                  args.runs, args.min_seconds)
         if "achieved_gflops" in row:
             row["fraction_of_gemm_peak"] = row["achieved_gflops"] / peak["gflops_best"]
-        if args.compare_torch:
-            t = compare_torch(stage, sample_feeds(stage, args.batch), threads, args.warmup, args.runs,
-                              args.min_seconds)
-            row["torch"] = t
-            row["ort_speedup_vs_torch"] = t["median_ms"] / row["median_ms"]
         rows.append(row)
-        print(format_row(row), file=sys.stderr)
+        if args.compare_torch:
+            torch_jobs.append((row, stage.stage, stage.facts, sample_feeds(stage, args.batch)))
+        else:
+            print(format_row(row), file=sys.stderr)
         del stage
+    for row, name, facts, feeds in torch_jobs:
+        t = compare_torch(name, facts, feeds, threads, args.warmup, args.runs, args.min_seconds)
+        row["torch"] = t
+        row["ort_speedup_vs_torch"] = t["median_ms"] / row["median_ms"]
+        print(format_row(row), file=sys.stderr)
     report = {
         "format": "sharp-bench report",
         "machine": {"cpu": cpu_model(), "logical_cpus": os.cpu_count(), "threads": threads,
@@ -230,6 +233,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--video", type=Path, help="also time sharp-run end to end on this video")
     p.add_argument("--intrinsics", type=Path, help="cam.json for --video (default: H2O cam4)")
     p.add_argument("--every", type=int, default=1, help="light mode for the end-to-end run")
+    p.add_argument("--quick-peak", action="store_true", help="measure the GEMM peak at one small size (tests)")
     p.add_argument("--out", type=Path, help="write the report as JSON")
     p.add_argument("--plot", type=Path, help="write a PNG chart")
     return p

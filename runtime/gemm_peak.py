@@ -45,8 +45,7 @@ def matmul_model(n: int, opset: int = 17) -> bytes:
     return _field(1, 8) + _field(8, opset_id) + _field(7, graph)  # ir_version 8
 
 
-def measure_gemm_peak(threads: int, n: int = 2048, repeats: int = 8, providers: list[str] | None = None) -> dict:
-    """Best-of-`repeats` fp32 GEMM throughput in GFLOP/s with `threads` intra-op threads."""
+def _one_size(threads: int, n: int, repeats: int, providers: list[str] | None) -> list[float]:
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
@@ -61,6 +60,22 @@ def measure_gemm_peak(threads: int, n: int = 2048, repeats: int = 8, providers: 
         t = time.perf_counter()
         sess.run(None, {"A": a, "B": b})
         times.append(time.perf_counter() - t)
-    flops = 2.0 * n**3
-    return {"n": n, "threads": threads, "gflops_best": flops / min(times) / 1e9,
-            "gflops_median": flops / float(np.median(times)) / 1e9, "kernel": "onnxruntime MatMul (MLAS)"}
+    return times
+
+
+SIZES = (1024, 2048, 3072, 4096)
+
+
+def measure_gemm_peak(threads: int, sizes: tuple[int, ...] = SIZES, repeats: int = 5,
+                      providers: list[str] | None = None) -> dict:
+    """fp32 GEMM throughput in GFLOP/s with `threads` intra-op threads: the best over a sweep of square
+    sizes (MLAS's speed depends on the shape, and a peak should not be an unlucky size)."""
+    per_size = {}
+    for n in sizes:
+        times = _one_size(threads, n, repeats, providers)
+        per_size[n] = (2.0 * n**3 / min(times) / 1e9, 2.0 * n**3 / float(np.median(times)) / 1e9)
+    best_n = max(per_size, key=lambda n: per_size[n][0])
+    return {"n": best_n, "threads": threads, "gflops_best": per_size[best_n][0],
+            "gflops_median": per_size[best_n][1],
+            "per_size_gflops_best": {str(n): v[0] for n, v in per_size.items()},
+            "kernel": "onnxruntime MatMul (MLAS), square fp32, best over sizes"}

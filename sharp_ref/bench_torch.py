@@ -33,10 +33,10 @@ def reference_module(stage: str, facts: dict) -> torch.nn.Module:
         from sharp_ref.action_transformer import build_action_transformer
 
         return S.ActionStage(build_action_transformer()[0]).eval()
-    if stage == "detector":
-        from sharp_ref.yolov7 import build_for_bench
+    if stage == "detector":  # the exported graph is the fused deploy model: time the same
+        from sharp_ref.yolov7 import build_yolov7
 
-        return build_for_bench(facts).eval()
+        return build_yolov7(facts.get("variant", "yolov7-tiny"), int(facts.get("nc", 8))).fuse().eval()
     raise KeyError(f"no torch reference for stage {stage!r}")
 
 

@@ -27,7 +27,7 @@ def test_hand_encoded_matmul_model_is_valid_and_correct():
 def report(tmp_path_factory):
     d = tmp_path_factory.mktemp("bench")
     rc = main(["--models", str(tiny_models().models_dir), "--runs", "3", "--warmup", "1", "--compare-torch",
-               "--stages", "pose,action", "--video", str(SAMPLE_VIDEO), "--intrinsics", str(SAMPLE_CAM),
+               "--stages", "pose,action", "--quick-peak", "--video", str(SAMPLE_VIDEO), "--intrinsics", str(SAMPLE_CAM),
                "--out", str(d / "report.json"), "--plot", str(d / "report.png")])
     assert rc == 0
     return json.loads((d / "report.json").read_text()), d
