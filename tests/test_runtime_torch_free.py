@@ -12,7 +12,7 @@ import sys
 
 from tests.model_fixtures import ROOT, SAMPLE_CAM, SAMPLE_VIDEO, tiny_models
 
-BLOCKED = ("torch", "torchvision", "onnx", "onnxsim")
+BLOCKED = ("torch", "torchvision", "onnx", "onnxsim", "PIL", "safetensors")  # edge installs have none of these
 
 BLOCKER = f"BLOCKED = {BLOCKED!r}\n" + """
 import importlib.abc, sys
