@@ -17,6 +17,7 @@ from onnx import TensorProto, helper
 from export.flops import count_flops
 from export.stage import ExportStage
 from runtime import contract as C
+from runtime import package_version
 from runtime.atomic import atomic_write_bytes
 from runtime.facts import stage_facts
 
@@ -69,14 +70,8 @@ class ExportResult:
 def versions() -> dict[str, str]:
     import onnxruntime
 
-    try:
-        from importlib.metadata import version
-
-        sharp = version("sharp-edge")
-    except Exception:
-        sharp = "unknown"
     return {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
-            "sharp-edge": sharp, "opset": str(OPSET)}
+            "sharp-edge": package_version(), "opset": str(OPSET)}
 
 
 def _dynamic_axes(contract: C.StageContract) -> dict[str, dict[int, str]]:

@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 
 from calib.intrinsics import Intrinsics
+from runtime import package_version
 from runtime.facts import FRAME_VECTOR_LAYOUT, HANDS, JOINTS_PER_HAND
 from runtime.frame_vector import frame_vector, sample_indices
 from runtime.light import FrameSchedule
@@ -213,13 +214,7 @@ def action_record(seg: Segment, frames: np.ndarray, result: ActionResult, source
 
 
 def versions() -> dict[str, str]:
-    try:
-        from importlib.metadata import version
-
-        sharp = version("sharp-edge")
-    except Exception:
-        sharp = "unknown"
-    return {"sharp-edge": sharp, "onnxruntime": ort.__version__, "numpy": np.__version__,
+    return {"sharp-edge": package_version(), "onnxruntime": ort.__version__, "numpy": np.__version__,
             "opencv": cv2.__version__, "python": platform.python_version()}
 
 

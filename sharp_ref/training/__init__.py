@@ -38,6 +38,18 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def start_run(threads: int | None, seed: int, device: str, out: str | Path) -> tuple["torch.device", Path]:
+    """What every training does first: threads, seeds, device, the run folder."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    seed_everything(seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return pick_device(device), out
+
+
 def pick_device(name: str = "auto") -> "torch.device":
     import torch
 

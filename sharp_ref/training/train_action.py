@@ -22,8 +22,8 @@ from torch.utils.data import DataLoader
 
 from sharp_ref import h2o
 from sharp_ref.action_transformer import Hand3DActionTransformer, build_action_transformer
-from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, pick_device, progress, restore,
-                                save_best, save_last, seed_everything, set_lr, step_lr)
+from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, progress, restore,
+                                save_best, save_last, set_lr, start_run, step_lr)
 from sharp_ref.training.augment import ActionAugmentation
 from sharp_ref.training.datasets import ActionClips
 from sharp_ref.training.train_pose import _plain
@@ -99,12 +99,7 @@ def predict(model: nn.Module, loader: DataLoader, device: torch.device) -> tuple
 
 def train_action(cfg: ActionTrainConfig) -> dict:
     """Run (or resume) an action training; returns the last epoch's record plus epochs_run."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    seed_everything(cfg.seed)
-    device = pick_device(cfg.device)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    device, out = start_run(cfg.threads, cfg.seed, cfg.device, cfg.out)
     train_set = clips_dataset(cfg, "train", train=cfg.augment)
     if not cfg.augment:
         train_set.train = False

@@ -24,8 +24,8 @@ from sharp_ref import h2o
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D, build_effhandegonet3d
 from sharp_ref.efficientnet_v2 import HEAD_CH
 from sharp_ref.geometry import lift, soft_argmax, to_pixels
-from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, pick_device, progress, restore,
-                                save_best, save_last, seed_everything, set_lr, step_lr)
+from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, progress, restore,
+                                save_best, save_last, set_lr, start_run, step_lr)
 from sharp_ref.training.augment import PoseAugmentation
 from sharp_ref.training.datasets import PoseFrames
 from sharp_ref.training.losses import SharpPoseLoss
@@ -202,12 +202,7 @@ def train_mode(model: EffHandEgoNet3D, frozen_backbone: bool) -> None:
 
 def train_pose(cfg: PoseTrainConfig) -> dict:
     """Run (or resume) a pose training; returns the final summary (also the last metrics-log line)."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    seed_everything(cfg.seed)
-    device = pick_device(cfg.device)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    device, out = start_run(cfg.threads, cfg.seed, cfg.device, cfg.out)
     aug = PoseAugmentation(blur_p=cfg.blur_p)
     train_set = PoseFrames(cfg.data, pose_split(cfg, "train", cfg.max_train), train=cfg.augment, mask=cfg.mask,
                            input_size=cfg.input_size, augmentation=aug, seed=cfg.seed,
