@@ -24,7 +24,7 @@ from pathlib import Path
 from calib import quant_data as Q
 from export import variants as V
 from export.int8_format import FORMATS
-from runtime.cpu import cpu_info
+from runtime.core.cpu import cpu_info
 from tests.int8_emulation import saturation_report
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO
 

@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 import torch
 
-from runtime import detection, nms
 from runtime.bench_postprocess import LAYOUTS, synthetic_predictions
-from runtime.facts import DETECTOR_IOU_THRESHOLD, DETECTOR_MAX_DETECTIONS
+from runtime.core import detection, nms
+from runtime.core.facts import DETECTOR_IOU_THRESHOLD, DETECTOR_MAX_DETECTIONS
 from sharp_ref import yolov7_nms
 
 

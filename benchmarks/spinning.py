@@ -25,13 +25,12 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from calib.intrinsics import Intrinsics
-from runtime.cpu import cpu_info
+from runtime.core.cpu import available_cpus, cpu_info
+from runtime.core.facts import H2O_INTRINSICS
+from runtime.core.intrinsics import Intrinsics
 from runtime.engines import onnxruntime_engine as E
-from runtime.facts import H2O_INTRINSICS
 from runtime.outputs import OutputSet
 from runtime.pipeline import Camera, Pipeline, RunConfig, load_models
-from runtime.session import available_cpus
 from runtime.sources import open_source
 
 # The first is onnxruntime's own default (spinning on, denormals kept): the reference of the ratios.

@@ -1,1 +1,1 @@
-"""Camera intrinsics and quantisation calibration (torch-free)."""
+"""Camera calibration: a chessboard video or image folder -> cam.json (`sharp-calib`), on the core's intrinsics."""

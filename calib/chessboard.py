@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calib.intrinsics import Intrinsics, IntrinsicsError
+from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 
 IMAGE_SUFFIXES: frozenset[str] = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"})
 # Distortion models: name -> (calibrateCamera flags, number of coefficients kept; 0 = none).

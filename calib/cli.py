@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from calib.chessboard import DIST_MODELS, CalibrationError, calibrate, parse_pattern
-from calib.intrinsics import Intrinsics, IntrinsicsError
+from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 
 PROG = "sharp-calib"
 HIGH_RMS_PX = 1.0  # above this the calibration is suspicious; say so
@@ -97,7 +97,7 @@ def _describe(k: Intrinsics) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from runtime.validate import check_output_file
+    from runtime.core.validate import check_output_file
 
     if args.command in ("h2o", "chessboard"):  # before any reading: a bad -o costs nothing
         check_output_file(args.out, [args.txt if args.command == "h2o" else args.input], option="-o")
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except SystemExit as done:  # --help
         return int(done.code or 0)
-    from runtime.validate import ValidationError, describe_os_error
+    from runtime.core.validate import ValidationError, describe_os_error
 
     try:
         return _run(args)

@@ -6,7 +6,7 @@ import argparse
 
 from export.samples import action_inputs
 from export.stage import ExportStage
-from runtime.contract import ACTION
+from runtime.core.contract import ACTION
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.stages import ActionStage
 

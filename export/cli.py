@@ -7,7 +7,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from runtime.facts import DEFAULT_DEPTH_BACKEND, DEPTH_BACKENDS, DPT_HYBRID
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_BACKENDS, DPT_HYBRID
 
 # stage name -> "module:function"; the function takes the parsed args and returns a list of ExportStage.
 STAGE_BUILDERS: dict[str, str] = {
@@ -51,7 +51,7 @@ def parser() -> argparse.ArgumentParser:
                    "($SHARP_HOME); stages with nothing cached are exported UNTRAINED")
     p.add_argument("--download", action="store_true",
                    help="with --weights auto: first fetch the weights the cache lacks (else it never downloads)")
-    from calib.quant_data import DEFAULT_FRAMES, HELD_OUT_EVERY
+    from export.calibration_data import DEFAULT_FRAMES, HELD_OUT_EVERY
 
     v = p.add_argument_group("reduced-precision variants (written under the same names into --out)")
     v.add_argument("--precision", choices=["fp32", "fp16"], default="fp32",
@@ -75,7 +75,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def selected_stages(args: argparse.Namespace) -> list[str]:
-    from runtime.validate import ValidationError, stage_list
+    from runtime.core.validate import ValidationError, stage_list
 
     if args.all:
         return list(ALL_STAGES) + (["frame"] if args.frame else [])
@@ -96,7 +96,7 @@ def selected_stages(args: argparse.Namespace) -> list[str]:
 
 def final_names(args: argparse.Namespace, names: list[str]) -> list[str]:
     """The file names this export writes into --out (each stage's graph, variants, the manifest)."""
-    from runtime.contract import MANIFEST_NAME
+    from runtime.core.contract import MANIFEST_NAME
 
     files = [f"{n}.onnx" for n in names]
     if "detector" in names and args.detector_nms:
@@ -106,7 +106,7 @@ def final_names(args: argparse.Namespace, names: list[str]) -> list[str]:
 
 def check_paths(args: argparse.Namespace, names: list[str]) -> None:
     """Before any export: --out is a folder we can write, and no output replaces one of the inputs."""
-    from runtime.validate import ValidationError, check_output_folder, int_in_range
+    from runtime.core.validate import ValidationError, check_output_folder, int_in_range
 
     if args.quantize or args.precision != "fp32":
         int_in_range(args.calib_frames, "--calib-frames", 2, 10_000)
@@ -151,7 +151,7 @@ def variant_plan(args: argparse.Namespace, names: list[str]):
     if args.calib_data is None:
         raise SystemExit(f"sharp-export: a {precision} variant needs --calib-data VIDEO_OR_FOLDER "
                          "(frames to calibrate on and to measure its drift from fp32)")
-    from calib.quant_data import camera, load_calibration_frames
+    from export.calibration_data import camera, load_calibration_frames
     from export.int8_format import DEFAULT_FORMAT, FORMATS
     from export.variants import VariantPlan
 
@@ -180,14 +180,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     names = selected_stages(args)
     check_depth_options(args, names)
-    from calib.intrinsics import IntrinsicsError
-    from calib.quant_data import CalibrationDataError
+    from export.calibration_data import CalibrationDataError
     from export.weights import WeightsError
     from export.writer import ExportError, export_stage, write_manifest
-    from runtime.atomic import Staging
-    from runtime.contract import MANIFEST_NAME
+    from runtime.core.atomic import Staging
+    from runtime.core.contract import MANIFEST_NAME
+    from runtime.core.intrinsics import IntrinsicsError
+    from runtime.core.validate import ValidationError, describe_os_error
     from runtime.interrupt import Interrupted, StopOnSignal
-    from runtime.validate import ValidationError, describe_os_error
     from sharp_ref.checkpoints import CheckpointError
 
     expected = (CheckpointError, ExportError, CalibrationDataError, IntrinsicsError, ValidationError, WeightsError)

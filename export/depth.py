@@ -15,8 +15,8 @@ import copy
 import torch
 
 from export.stage import ExportStage, float64_twin
-from runtime.contract import DEPTH
-from runtime.facts import DEFAULT_DEPTH_BACKEND, DEPTH_ANYTHING_V2_SMALL, DEPTH_INPUT_SIZE, depth_facts
+from runtime.core.contract import DEPTH
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_ANYTHING_V2_SMALL, DEPTH_INPUT_SIZE, depth_facts
 from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid, fold_weight_standardisation
 
 SAMPLE_SEED = 0
@@ -89,7 +89,7 @@ def build(args: argparse.Namespace) -> list[ExportStage]:
                 "architecture": "DPT-Hybrid (MiDaS v3.0), Hugging Face Intel/dpt-hybrid-midas layout",
                 "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
                 "weight_standardisation": f"folded into {folded} conv weights before export",
-                "preprocess": "runtime.depth_preprocess.preprocess_depth: PIL-exact BILINEAR squash, RGB / 255",
+                "preprocess": "runtime.core.resize.preprocess_depth: PIL-exact BILINEAR squash, RGB / 255",
             },
         )
     ]

@@ -7,7 +7,7 @@ copy holds the position embeddings already resized for N (a constant, not a bicu
 
 Parity: the oracle is a float64 run of the reference (the fixed-size copy is not used for it). torch's own
 fp32 error against it is the fp32 noise of this network on this input; the exporter allows the ONNX graph
-runtime.parity.NOISE_FACTOR times that, relative to the map's range, like every other stage.
+runtime.core.parity.NOISE_FACTOR times that, relative to the map's range, like every other stage.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import copy
 import torch
 
 from export.stage import ExportStage
-from runtime.contract import depth_contract
-from runtime.facts import DEPTH_ANYTHING_V2_SMALL, depth_facts
+from runtime.core.contract import depth_contract
+from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, depth_facts
 from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything_v2, fix_input_size
 
 TRACE_BATCH = 1

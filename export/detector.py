@@ -16,13 +16,19 @@ import torch
 from torch import nn
 
 from export.stage import ExportStage, float64_twin
-from runtime import detection
-from runtime.contract import DETECTOR, DETECTOR_NMS
-from runtime.facts import DETECTOR_CONF_THRESHOLD, DETECTOR_INPUT_SIZE, DETECTOR_IOU_THRESHOLD, H2O_OBJECTS
-from runtime.facts import DETECTOR_CLASS_OFFSET, DETECTOR_MAX_DETECTIONS
+from runtime.core import detection
+from runtime.core.contract import DETECTOR, DETECTOR_NMS
+from runtime.core.facts import (
+    DETECTOR_CLASS_OFFSET,
+    DETECTOR_CONF_THRESHOLD,
+    DETECTOR_INPUT_SIZE,
+    DETECTOR_IOU_THRESHOLD,
+    DETECTOR_MAX_DETECTIONS,
+    H2O_OBJECTS,
+)
 from sharp_ref import yolov7_nms
 from sharp_ref.yolov7 import STRIDES, YOLOv7, build_yolov7, calibration_images, default_names
-from sharp_ref.yolov7_loading import read_detector_checkpoint, model_from_checkpoint
+from sharp_ref.yolov7_loading import model_from_checkpoint, read_detector_checkpoint
 
 
 # The NMS graph; a separate contract so `detector.onnx` keeps the public one exactly.

@@ -10,7 +10,7 @@ import torch
 from export.depth import sample_images
 from export.samples import pose_inputs
 from export.stage import ExportStage, float64_twin
-from runtime.contract import FRAME
+from runtime.core.contract import FRAME
 from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid, fold_weight_standardisation
 from sharp_ref.effhandegonet3d import build_effhandegonet3d
 from sharp_ref.stages import FrameStage, PoseStage

@@ -6,7 +6,7 @@ import argparse
 
 from export.samples import pose_inputs
 from export.stage import ExportStage
-from runtime.contract import POSE
+from runtime.core.contract import POSE
 from sharp_ref.effhandegonet3d import build_effhandegonet3d
 from sharp_ref.stages import PoseStage
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from runtime.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE_INPUT_SIZE
+from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE_INPUT_SIZE
 
 
 def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: int = 0) -> tuple[torch.Tensor, ...]:

@@ -1,7 +1,7 @@
 """What one stage hands the exporter: a traceable module, inputs to trace and check with, and its oracles.
 
 Parity bounds are not listed here: they are derived per output field from fp32 noise at export
-(`runtime.parity`), by running the oracle in float32 and in float64 on the same inputs.
+(`runtime.core.parity`), by running the oracle in float32 and in float64 on the same inputs.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from runtime.contract import StageContract
+from runtime.core.contract import StageContract
 
 
 @dataclass
@@ -23,7 +23,7 @@ class ExportStage:
     is the fp32 oracle (by default the module itself in eager mode); `reference64` the same arithmetic in
     float64 (by default a float64 copy of `module`; give it where the oracle is another network, e.g. the
     unfolded or unfused model). The ONNX graph may differ from float64 by a small multiple of the fp32
-    oracle's own distance from it, field by field (`runtime.parity`).
+    oracle's own distance from it, field by field (`runtime.core.parity`).
     """
 
     contract: StageContract

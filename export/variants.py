@@ -27,10 +27,22 @@ import onnx
 from calib import quant_data as Q
 from export.int8_format import DEFAULT_FORMAT, Int8Format, weights_outside_range
 from export.writer import ExportError
-from runtime.contract import META_FACTS
-from runtime.drift import (BOUNDS, DEPTH_BOUNDS, METRICS, POSE_BOUNDS, Bound, action_metrics,  # noqa: F401
-                           depth_metrics, detector_metrics, frame_metrics, keep_mask, mask_iou, pose_metrics)
-from runtime.facts import DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD, DETECTOR_IOU_THRESHOLD
+from runtime.core.contract import META_FACTS
+from runtime.core.drift import (  # noqa: F401
+    BOUNDS,
+    DEPTH_BOUNDS,
+    METRICS,
+    POSE_BOUNDS,
+    Bound,
+    action_metrics,
+    depth_metrics,
+    detector_metrics,
+    frame_metrics,
+    keep_mask,
+    mask_iou,
+    pose_metrics,
+)
+from runtime.core.facts import DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD, DETECTOR_IOU_THRESHOLD
 from runtime.verify import Canary
 
 HEAVY_OPS = frozenset({"Conv", "ConvTranspose", "MatMul", "Gemm"})
@@ -459,8 +471,8 @@ def validation_record(precision: str, int8_format: Int8Format) -> tuple[dict[str
     """
     import onnxruntime
 
-    from runtime import contract as C
-    from runtime.cpu import cpu_info
+    from runtime.core import contract as C
+    from runtime.core.cpu import cpu_info
 
     cpu = {**cpu_info(), "onnxruntime": onnxruntime.__version__}  # int8 kernels differ between ORT versions too
     manifest: dict = {"validated_cpu": cpu}

@@ -17,11 +17,11 @@ from onnx import TensorProto, helper
 
 from export.flops import count_flops
 from export.stage import ExportStage, float64_twin
-from runtime import contract as C
 from runtime import package_version
-from runtime import parity as P
-from runtime.atomic import atomic_write_bytes
-from runtime.facts import stage_facts
+from runtime.core import contract as C
+from runtime.core import parity as P
+from runtime.core.atomic import atomic_write_bytes
+from runtime.core.facts import stage_facts
 from runtime.verify import Canary, canary_name, write_canary
 
 OPSET = 17
@@ -212,7 +212,7 @@ def parity(model_bytes: bytes, stage: ExportStage) -> Parity:
     """Run the written graph in onnxruntime, the oracle in torch fp32 and float64, on the same sample.
 
     Each output field's ONNX error from float64 must be within NOISE_FACTOR times torch fp32's own
-    (runtime.parity): a bound that scales with the weights, never a fixed number below fp32 noise.
+    (runtime.core.parity): a bound that scales with the weights, never a fixed number below fp32 noise.
     """
     c = stage.contract
     sample = stage.check_inputs or stage.example_inputs
@@ -326,7 +326,7 @@ def write_manifest(out_dir: Path, results: list[ExportResult], staging: Path | N
     With `staging` (sharp-export's private folder, where `results` were written) the merged manifest is
     written there, to be moved into DIR with the graphs. Old entries keep only plain file names.
     """
-    from runtime.validate import MANIFEST_FILE_CAP, plain_file_name, read_text_capped
+    from runtime.core.validate import MANIFEST_FILE_CAP, plain_file_name, read_text_capped
 
     path = Path(out_dir) / C.MANIFEST_NAME
     entries: dict[str, dict] = {}

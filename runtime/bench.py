@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from runtime import contract as C
-from runtime.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
-from runtime.atomic import atomic_write_bytes, atomic_write_text
-from runtime.cpu import cpu_info, isa_summary
+from runtime.core import contract as C
+from runtime.core.atomic import atomic_write_bytes, atomic_write_text
+from runtime.core.cpu import available_cpus, cpu_info, isa_summary
+from runtime.core.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
+from runtime.core.validate import ValidationError, stage_list
 from runtime.gemm_peak import SIZES, measure_gemm_peak
 from runtime.models import depth_backend
-from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
-from runtime.validate import ValidationError, stage_list
+from runtime.session import RuntimeModelError, StageSession, open_stage, read_manifest
 
 STAGE_ORDER = ("depth", "pose", "detector", "action", "frame")
 # Bounds on what one benchmark may ask of the machine: a depth batch of 256 is already ~0.5 GB of input.
@@ -290,8 +290,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def validate_args(args: argparse.Namespace) -> None:
-    """Every option and path checked before the first model is loaded (runtime.validate)."""
-    from runtime.validate import check_output_file, int_in_range, positive_finite, regular_file, thread_count
+    """Every option and path checked before the first model is loaded (runtime.core.validate)."""
+    from runtime.core.validate import check_output_file, int_in_range, positive_finite, regular_file, thread_count
 
     args.threads = thread_count(args.threads, args.oversubscribe)
     int_in_range(args.batch, "--batch", 1, MAX_BATCH)
@@ -307,7 +307,7 @@ def validate_args(args: argparse.Namespace) -> None:
     if args.video is not None and not Path(args.video).is_dir():
         regular_file(args.video, "video")
     if args.intrinsics is not None:
-        from calib.intrinsics import Intrinsics
+        from runtime.core.intrinsics import Intrinsics
 
         Intrinsics.from_json(args.intrinsics)
     inputs = [args.video, args.intrinsics, Path(args.models) / C.MANIFEST_NAME]
@@ -334,8 +334,8 @@ def check_engine_args(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.core.validate import describe_os_error
     from runtime.sources import SourceError
-    from runtime.validate import describe_os_error
 
     args = parser().parse_args(argv)
     try:

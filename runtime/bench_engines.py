@@ -5,7 +5,7 @@ rotating every round, so load from other processes on a shared machine falls on 
 Each column gets its median, its ratio to onnxruntime CPU fp32 (the baseline the export was checked
 with), its fraction of the fp32 GEMM peak onnxruntime measured in the same run, and of its own engine's
 GEMM peak at its precision (a bf16 column can pass 100% of the fp32 one), and how far its outputs are
-from the baseline's: fp32 parity fields and the drift metrics of runtime.drift.
+from the baseline's: fp32 parity fields and the drift metrics of runtime.core.drift.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import drift as D
-from runtime import parity as P
+from runtime.core import drift as D
+from runtime.core import parity as P
 from runtime.engines import (
     BASELINE,
     EngineOptions,
@@ -188,7 +188,7 @@ def plot(report: dict, path: Path) -> None:
     """Per stage one bar per column, scaled to the stage's slowest column (stages differ by 1000x)."""
     import cv2
 
-    from runtime.atomic import atomic_write_bytes
+    from runtime.core.atomic import atomic_write_bytes
 
     side = report["engines"]
     cols = side["columns"]

@@ -11,8 +11,8 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from calib.intrinsics import Intrinsics
-from runtime.facts import H2O_INTRINSICS
+from runtime.core.facts import H2O_INTRINSICS
+from runtime.core.intrinsics import Intrinsics
 from runtime.outputs import OutputSet
 from runtime.pipeline import Camera, Pipeline, RunConfig, load_models
 from runtime.sources import open_source

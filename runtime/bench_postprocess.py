@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from runtime import detection
 from runtime.bench import summarise, time_calls
-from runtime.facts import (
+from runtime.core import detection
+from runtime.core.facts import (
     DETECTOR_CONF_THRESHOLD,
     DETECTOR_INPUT_SIZE,
     DETECTOR_IOU_THRESHOLD,

@@ -10,7 +10,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 from runtime.verify import FileCheck
@@ -43,7 +42,8 @@ def check_folder(models_dir: Path, provider: str = "cpu", threads: int | None = 
     """Open every file the manifest lists (sha256 and contract checked) and run its canary.
 
     A file an engine computes in reduced precision (OpenVINO bf16) is judged by its stage's drift bounds."""
-    from runtime.session import RuntimeModelError, available_cpus, open_stage, read_manifest
+    from runtime.core.cpu import available_cpus
+    from runtime.session import RuntimeModelError, open_stage, read_manifest
     from runtime.verify import check_file
 
     manifest = read_manifest(models_dir)
@@ -65,10 +65,10 @@ def check_folder(models_dir: Path, provider: str = "cpu", threads: int | None = 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    from runtime.atomic import atomic_write_bytes
+    from runtime.core.atomic import atomic_write_bytes
+    from runtime.core.validate import ValidationError, check_output_file, thread_count
     from runtime.engines import EngineOptions, check_choice
     from runtime.session import RuntimeModelError
-    from runtime.validate import ValidationError, check_output_file, thread_count
     from runtime.verify import format_table
 
     try:
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{label_of(args.provider, options)}"
           + (f" (canary run time: {seconds})" if seconds else ""))
     if args.json is not None:
-        from runtime.cpu import cpu_info
+        from runtime.core.cpu import cpu_info
 
         doc = {"format": "sharp-check report", "cpu": cpu_info(), "provider": label_of(args.provider, options),
                "files": [c.as_dict() for c in checks]}

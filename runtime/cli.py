@@ -106,8 +106,8 @@ def engine_options(args: argparse.Namespace):
 
 def check_options(args: argparse.Namespace) -> None:
     """The checks that need no file: cheap, so a typo costs nothing (sharp-batch runs them once for all)."""
+    from runtime.core.validate import positive_finite, thread_count
     from runtime.engines import check_choice
-    from runtime.validate import positive_finite, thread_count
 
     check_choice(args.provider, engine_options(args))
     args.threads = thread_count(args.threads, args.oversubscribe)
@@ -144,11 +144,11 @@ def process(args: argparse.Namespace, models=None, on_progress=None,
     """
     import contextlib
 
-    from calib.intrinsics import Intrinsics
+    from runtime.core.intrinsics import Intrinsics
+    from runtime.core.validate import check_output_folder
     from runtime.outputs import FINAL_NAMES, OutputSet, prepare_output_dir
     from runtime.pipeline import Camera, Pipeline, RunConfig
     from runtime.sources import open_source
-    from runtime.validate import check_output_folder
     from runtime.windows import SlidingWindows, parse_segments
 
     check_options(args)
@@ -219,11 +219,11 @@ def quiet_native_logs() -> None:
 
 def expected_errors() -> tuple[type[Exception], ...]:
     """The errors a user can cause: one line naming the problem, never a traceback."""
-    from calib.intrinsics import IntrinsicsError
+    from runtime.core.intrinsics import IntrinsicsError
+    from runtime.core.validate import ValidationError
     from runtime.outputs import OutputError
     from runtime.session import RuntimeModelError
     from runtime.sources import SourceError
-    from runtime.validate import ValidationError
     from runtime.windows import SegmentsError
 
     return (UsageError, IntrinsicsError, OutputError, RuntimeModelError, SourceError, SegmentsError,
@@ -232,7 +232,7 @@ def expected_errors() -> tuple[type[Exception], ...]:
 
 def describe_error(e: BaseException) -> str:
     """The line sharp-run prints for `e` after its name: 'error: ...', or 'internal error: ...' for a bug."""
-    from runtime.validate import describe_os_error
+    from runtime.core.validate import describe_os_error
 
     if isinstance(e, expected_errors()):
         return f"error: {e}"

@@ -1,7 +1,7 @@
 """This machine's fp32 GEMM peak, measured with onnxruntime's own MatMul kernel.
 
 `sharp-bench` puts every stage's achieved GFLOP/s beside this figure. The one-node MatMul model is
-encoded as protobuf bytes by hand (`runtime.onnx_bytes`), so the runtime needs no `onnx` package.
+encoded as protobuf bytes by hand (`runtime.core.onnx_bytes`), so the runtime needs no `onnx` package.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import time
 import numpy as np
 import onnxruntime as ort
 
-from runtime.onnx_bytes import FLOAT, model, node, value_info
+from runtime.core.onnx_bytes import FLOAT, model, node, value_info
 
 
 def matmul_model(n: int, opset: int = 17) -> bytes:

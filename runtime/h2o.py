@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.atomic import atomic_write_text
+from runtime.core.atomic import atomic_write_text
 
 CAMERA = "cam4"
 RGB_DIR = "rgb"

@@ -7,7 +7,7 @@ default 64/32 windows is about 40% of the frames. Held frames are marked in fram
 
 from __future__ import annotations
 
-from runtime.frame_vector import sample_indices
+from runtime.core.frame_vector import sample_indices
 from runtime.windows import FixedSegments, Segment, SlidingWindows
 
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.depth_preprocess import preprocess_depth
-from runtime.facts import DEPTH_INPUT_SIZE, DEPTH_RESAMPLE, DPT_HYBRID, LEGACY_RESAMPLE, RESAMPLE_RULES
+from runtime.core.facts import DEPTH_INPUT_SIZE, DEPTH_RESAMPLE, DPT_HYBRID, LEGACY_RESAMPLE, RESAMPLE_RULES
+from runtime.core.resize import preprocess_depth
 from runtime.session import RuntimeModelError, StageSession
 
 
@@ -181,13 +181,13 @@ OBJECT_RULES = ("best", "authors")  # highest score after NMS / the SHARP author
 class DetectorModel:
     """YOLOv7: a frame -> the manipulated object (or None): letterbox, NMS, box back to the frame, choice.
 
-    The geometry and selection live in `runtime.detection` (shared with the reference); thresholds, input
+    The geometry and selection live in `runtime.core.detection` (shared with the reference); thresholds, input
     size, pad value and class names come from the file's metadata.
     """
 
     def __init__(self, stage: StageSession, rule: str = "best") -> None:
-        from runtime import detection
-        from runtime.nms import float32_threshold
+        from runtime.core import detection
+        from runtime.core.nms import float32_threshold
 
         if rule not in OBJECT_RULES:
             raise RuntimeModelError(f"unknown object rule {rule!r}; choose from {', '.join(OBJECT_RULES)}")

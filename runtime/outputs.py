@@ -1,4 +1,4 @@
-"""sharp-run's output files, appearing complete or not at all (`runtime.atomic.Staging`).
+"""sharp-run's output files, appearing complete or not at all (`runtime.core.atomic.Staging`).
 
 Each output is written into the run's private staging folder inside `--out` and renamed to its final
 name only when the run has finished; a run that fails or is interrupted removes its staging folder, and
@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import IO, Any
 
-from runtime.atomic import Staging, clear_stale_staging
+from runtime.core.atomic import Staging, clear_stale_staging
 
 FRAMES_NAME = "frames.jsonl"
 ACTIONS_NAME = "actions.jsonl"

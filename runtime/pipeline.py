@@ -18,20 +18,28 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from calib.intrinsics import Intrinsics, IntrinsicsError
-from runtime import contract as C
 from runtime import package_version
-from runtime.facts import DEFAULT_THRESHOLD, DPT_HYBRID, FRAME_VECTOR_LAYOUT, HANDS, JOINTS_PER_HAND
-from runtime.frame_vector import frame_vector, sample_indices
+from runtime.core import contract as C
+from runtime.core.cpu import available_cpus
+from runtime.core.facts import DEFAULT_THRESHOLD, DPT_HYBRID, FRAME_VECTOR_LAYOUT, HANDS, JOINTS_PER_HAND
+from runtime.core.frame_vector import frame_vector, sample_indices
+from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 from runtime.engines.base import EngineOptions
 from runtime.light import FrameSchedule
 from runtime.models import (
-    ActionModel, ActionResult, DepthModel, DetectedObject, DetectorModel, FusedFrameModel, Hands, PoseModel,
+    ActionModel,
+    ActionResult,
+    DepthModel,
+    DetectedObject,
+    DetectorModel,
+    FusedFrameModel,
+    Hands,
+    PoseModel,
     no_depth,
 )
 from runtime.outputs import ACTIONS_NAME, FRAMES_NAME, SUMMARY_NAME, VIDEO_NAME, OutputSet
 from runtime.progress import Progress
-from runtime.session import RuntimeModelError, StageSession, available_cpus, open_stage, read_manifest
+from runtime.session import RuntimeModelError, StageSession, open_stage, read_manifest
 from runtime.sources import FrameSource
 from runtime.validated_cpu import cpu_check
 from runtime.windows import DEFAULT_STRIDE, DEFAULT_WINDOW, FixedSegments, Segment, SlidingWindows

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.facts import HAND_BONES, JOINTS_PER_HAND
+from runtime.core.facts import HAND_BONES, JOINTS_PER_HAND
 from runtime.models import DetectedObject, Hands
 from runtime.outputs import OutputError
 

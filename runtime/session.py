@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from runtime import contract as C
+from runtime.core import contract as C
 
 if TYPE_CHECKING:
     from runtime.engines.base import EngineOptions, EngineSession
@@ -28,42 +26,6 @@ class RuntimeModelError(Exception):
     """A model folder, file, provider or thread setting the runtime cannot use; the message says which and why."""
 
 
-# --- threads ---------------------------------------------------------------------------------------
-CGROUP_ROOT = Path("/sys/fs/cgroup")
-
-
-def cgroup_cpu_limit(root: Path = CGROUP_ROOT) -> float | None:
-    """CPUs allowed by the cgroup quota (v2 cpu.max or v1 cfs quota/period), or None when unlimited."""
-    try:
-        quota, period = (root / "cpu.max").read_text().split()[:2]
-        if quota != "max" and float(period) > 0:
-            return float(quota) / float(period)
-        return None
-    except (OSError, ValueError):
-        pass
-    try:
-        quota_us = float((root / "cpu" / "cpu.cfs_quota_us").read_text())
-        period_us = float((root / "cpu" / "cpu.cfs_period_us").read_text())
-        if quota_us > 0 and period_us > 0:
-            return quota_us / period_us
-    except (OSError, ValueError):
-        pass
-    return None
-
-
-def available_cpus(cgroup_root: Path = CGROUP_ROOT) -> int:
-    """CPUs this process may actually use: its affinity mask, capped by a cgroup CPU quota (at least 1).
-
-    os.cpu_count() reports the host's cores, which in a container or under taskset oversubscribes.
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    limit = cgroup_cpu_limit(cgroup_root)
-    if limit is not None:
-        cpus = min(cpus, max(1, math.ceil(limit)))
-    return max(1, cpus)
 
 
 # --- provider ----------------------------------------------------------------------------------------
@@ -99,7 +61,13 @@ def read_manifest(models_dir: Path) -> Manifest:
     Names are checked before any file is opened, so a manifest cannot make the runtime read (or print the
     hash of) a file elsewhere: no folders, no '..', no absolute paths, strings only.
     """
-    from runtime.validate import MANIFEST_FILE_CAP, InputFileError, ValidationError, plain_file_name, read_text_capped
+    from runtime.core.validate import (
+        MANIFEST_FILE_CAP,
+        InputFileError,
+        ValidationError,
+        plain_file_name,
+        read_text_capped,
+    )
 
     models_dir = Path(models_dir)
     if not models_dir.exists():
@@ -264,7 +232,7 @@ def open_stage(models_dir: Path, stage: str, manifest: Manifest, provider: str, 
 
     entry = manifest.entry_for_stage(stage)
     name = file_name or (entry["file"] if entry else f"{stage}.onnx")
-    from runtime.validate import ValidationError, plain_file_name
+    from runtime.core.validate import ValidationError, plain_file_name
 
     try:
         plain_file_name(name)

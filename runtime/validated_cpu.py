@@ -15,8 +15,8 @@ import json
 
 import onnxruntime as ort
 
-from runtime import contract as C
-from runtime import cpu
+from runtime.core import contract as C
+from runtime.core import cpu
 
 
 def _recorded(metadata: dict[str, str], entry: dict, meta_key: str, entry_key: str) -> dict | None:

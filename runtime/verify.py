@@ -3,8 +3,8 @@
 Export checks numerics once, on the exporting CPU. The same file can be wrong elsewhere (an int8 kernel
 that saturates without VNNI, a GPU provider, an altered file whose manifest hash was updated), so every
 exported file carries a canary: a few inputs, the reference outputs for them, and the bounds the file
-must meet (fp32 parity bounds from `runtime.parity` for fp32 files, the variant's drift bounds from
-`runtime.drift` for fp16/int8). The canary file is listed, with its sha256, in the file's manifest entry.
+must meet (fp32 parity bounds from `runtime.core.parity` for fp32 files, the variant's drift bounds from
+`runtime.core.drift` for fp16/int8). The canary file is listed, with its sha256, in the file's manifest entry.
 Stored as a NumPy .npz read with allow_pickle=False: numbers only, nothing that can run code.
 """
 
@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import drift as D
-from runtime import parity as P
-from runtime.atomic import atomic_write_bytes
-from runtime.validate import ValidationError, plain_file_name
+from runtime.core import drift as D
+from runtime.core import parity as P
+from runtime.core.atomic import atomic_write_bytes
+from runtime.core.validate import ValidationError, plain_file_name
 
 CANARY_SUFFIX = ".canary.npz"
 KINDS = ("parity", "drift")
@@ -35,7 +35,7 @@ class VerificationError(Exception):
 
 @dataclass
 class Canary:
-    """kind "parity" (fields of runtime.parity, bound = max) or "drift" (metrics of runtime.drift)."""
+    """kind "parity" (fields of runtime.core.parity, bound = max) or "drift" (metrics of runtime.core.drift)."""
 
     kind: str
     samples: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]  # (inputs, reference outputs)
@@ -66,7 +66,7 @@ def write_canary(path: Path, canary: Canary) -> dict:
 
 
 def _plain_name(name: object, models_dir: Path) -> Path:
-    """The canary's path: a plain file name (runtime.validate's rule for manifest names) ending in the suffix."""
+    """The canary's path: a plain file name (runtime.core.validate's rule for manifest names) ending in the suffix."""
     try:
         plain_file_name(name)
     except ValidationError:
@@ -162,10 +162,10 @@ def judged_bounds(stage: str, kind: str, bounds: tuple[D.Bound, ...], judge: str
     """(kind, bounds) an fp32 file's parity canary is judged by on an engine other than the exporter's.
 
     "recorded": as exported. "drift": the engine computes the fp32 file in reduced precision (OpenVINO
-    bf16), so it is judged like a variant, by the stage's drift metrics and bounds (runtime.drift.BOUNDS)
+    bf16), so it is judged like a variant, by the stage's drift metrics and bounds (runtime.core.drift.BOUNDS)
     against the canary's fp32 reference outputs. "engine": another fp32 engine (OpenVINO f32): the
     recorded parity bounds, except for the fields an in-graph whole-heatmap reduction makes
-    (runtime.parity.REDUCTION_FIELDS), which are judged by their drift bounds (see there).
+    (runtime.core.parity.REDUCTION_FIELDS), which are judged by their drift bounds (see there).
     """
     if judge not in JUDGES:
         raise ValueError(f"unknown judge {judge!r}; choose from {', '.join(JUDGES)}")

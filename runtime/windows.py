@@ -181,7 +181,7 @@ def _matches(sequence: str, input_path: str | None) -> bool:
 
 def parse_segments(path: str | Path, input_path: str | None = None, *, every_sequence: bool = False) -> list[Segment]:
     """Read a segments file. An H2O list naming several sequences is filtered to the one in `input_path`."""
-    from runtime.validate import SEGMENTS_FILE_CAP, InputFileError, read_text_capped
+    from runtime.core.validate import SEGMENTS_FILE_CAP, InputFileError, read_text_capped
 
     path = Path(path)
     try:

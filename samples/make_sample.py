@@ -19,12 +19,12 @@ import cv2
 import numpy as np
 
 try:
-    from calib.intrinsics import Intrinsics
-    from runtime.facts import H2O_INTRINSICS
+    from runtime.core.facts import H2O_INTRINSICS
+    from runtime.core.intrinsics import Intrinsics
 except ImportError:  # run from a plain checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from calib.intrinsics import Intrinsics
-    from runtime.facts import H2O_INTRINSICS
+    from runtime.core.facts import H2O_INTRINSICS
+    from runtime.core.intrinsics import Intrinsics
 
 FPS = 30
 NUM_FRAMES = 32

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, H2O_ACTIONS
+from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, H2O_ACTIONS
 from sharp_ref.checkpoints import load_into, read_state_dict, sha256_file
 
 D_MODEL = FRAME_VECTOR_LENGTH  # 135

@@ -14,7 +14,7 @@ import torch
 
 def depth_module(facts: dict) -> torch.nn.Module:
     """The depth file's own backend (its 1.1 "backend" fact; DPT-Hybrid for 1.0 files)."""
-    from runtime.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID
+    from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID
 
     if facts.get("backend", DPT_HYBRID) == DEPTH_ANYTHING_V2_SMALL:
         from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything_v2

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import DEPTH_ANYTHING_MEAN, DEPTH_ANYTHING_STD
+from runtime.core.facts import DEPTH_ANYTHING_MEAN, DEPTH_ANYTHING_STD
 from sharp_ref.attention import multi_head_attention
 
 # Architecture values of the Depth-Anything-V2-Small-hf config (see the project's depth_anything notes).

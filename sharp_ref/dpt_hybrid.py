@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import DEPTH_INPUT_SIZE, DEPTH_MEAN, DEPTH_STD
+from runtime.core.facts import DEPTH_INPUT_SIZE, DEPTH_MEAN, DEPTH_STD
 from sharp_ref.attention import multi_head_attention
 from sharp_ref.dpt_loading import load_dpt_hybrid_weights
 

@@ -218,7 +218,7 @@ JSON_FILE_CAP = 16 * 1024 * 1024  # a config.json or shard index is kilobytes; n
 
 
 def _read_json_text(path: Path) -> str:
-    from runtime.validate import InputFileError, read_text_capped
+    from runtime.core.validate import InputFileError, read_text_capped
 
     try:
         return read_text_capped(path, JSON_FILE_CAP, "JSON file")

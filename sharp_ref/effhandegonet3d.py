@@ -14,10 +14,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import IMAGENET_MEAN, IMAGENET_STD, JOINTS_PER_HAND
+from runtime.core.facts import IMAGENET_MEAN, IMAGENET_STD, JOINTS_PER_HAND
 from sharp_ref.checkpoints import CheckpointError, load_into, read_state_dict, sha256_file
-from sharp_ref.untrained import calibrate_batchnorm
 from sharp_ref.efficientnet_v2 import HEAD_CH, efficientnet_v2_s_features, init_efficientnet
+from sharp_ref.untrained import calibrate_batchnorm
 
 UPSAMPLE_CH = 256
 POOLED_FEATURES = HEAD_CH * 8 * 8  # 81920: MaxPool 2x2 on the 16x16 map, flattened C,H,W

@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calib.intrinsics import Intrinsics, IntrinsicsError
-from runtime.facts import FRAME_VECTOR_LENGTH, H2O_INTRINSICS, JOINTS_PER_HAND, NUM_JOINTS
-from runtime.frame_vector import frame_vector
+from runtime.core.facts import FRAME_VECTOR_LENGTH, H2O_INTRINSICS, JOINTS_PER_HAND, NUM_JOINTS
+from runtime.core.frame_vector import frame_vector
+from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 from runtime.h2o import CAMERA, INTRINSICS_FILE, RGB_DIR  # the layout's names, shared with the runtime
 
 DEPTH_DIR = "depth"

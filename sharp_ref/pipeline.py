@@ -3,7 +3,7 @@
 frame -> DPT-Hybrid depth -> SHARP mask -> EffHandEgoNet3D -> 3D hands (torch), object from the torch
 YOLOv7 and the reference NMS (`sharp_ref.yolov7_nms`; letterbox and box mapping by the shared torch-free
 helpers), frame vectors and clip sampling from
-`runtime.frame_vector` (the layout has one implementation), action from the Hand3DActionTransformer.
+`runtime.core.frame_vector` (the layout has one implementation), action from the Hand3DActionTransformer.
 Presence, present flags and the action choice are computed here in torch, independently of the runtime.
 """
 
@@ -16,15 +16,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime import detection
-from runtime.depth_preprocess import preprocess_depth
-from runtime.facts import (
-    CLIP_LENGTH, DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD, DETECTOR_INPUT_SIZE, DETECTOR_IOU_THRESHOLD,
-    H2O_ACTIONS, LETTERBOX_PAD_VALUE, POSE_INPUT_SIZE,
+from runtime.core import detection
+from runtime.core.facts import (
+    CLIP_LENGTH,
+    DEFAULT_THRESHOLD,
+    DETECTOR_CONF_THRESHOLD,
+    DETECTOR_INPUT_SIZE,
+    DETECTOR_IOU_THRESHOLD,
+    H2O_ACTIONS,
+    LETTERBOX_PAD_VALUE,
+    POSE_INPUT_SIZE,
 )
-from runtime.frame_vector import frame_vector, sample_indices
-from sharp_ref import yolov7_nms
+from runtime.core.frame_vector import frame_vector, sample_indices
+from runtime.core.resize import preprocess_depth
 from runtime.models import depth_input
+from sharp_ref import yolov7_nms
 
 
 @dataclass

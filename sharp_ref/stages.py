@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from runtime.facts import IMAGENET_MEAN, IMAGENET_STD
+from runtime.core.facts import IMAGENET_MEAN, IMAGENET_STD
 from sharp_ref.action_transformer import Hand3DActionTransformer
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D
 from sharp_ref.geometry import lift, soft_argmax, to_pixels

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import H2O_OBJECTS
+from runtime.core.facts import H2O_OBJECTS
 
 VARIANTS: tuple[str, ...] = ("yolov7", "yolov7-tiny")
 FORMS: tuple[str, ...] = ("training", "deploy")

@@ -10,14 +10,14 @@ adding class x `max_wh` to the coordinates, at most `max_det` kept, best first.
 
 Where the official code leaves the order of equal scores to an unstable sort, this reference fixes it:
 equal scores keep the lower candidate index first (stable sorts throughout). The runtime's compiled NMS
-(`runtime.detection`) must reproduce this selection exactly; tests/test_nms.py checks it.
+(`runtime.core.detection`) must reproduce this selection exactly; tests/test_nms.py checks it.
 """
 
 from __future__ import annotations
 
 import torch
 
-from runtime.facts import (
+from runtime.core.facts import (
     DETECTOR_CLASS_OFFSET,
     DETECTOR_CONF_THRESHOLD,
     DETECTOR_IOU_THRESHOLD,

@@ -22,8 +22,8 @@ from torch import nn
 
 from export.stage import ExportStage
 from export.writer import export_stage, write_manifest
-from runtime.contract import ACTION, DEPTH, DETECTOR, FRAME, POSE
-from runtime.facts import DEPTH_INPUT_SIZE, H2O_OBJECTS, HEATMAP_SIZE, NUM_JOINTS
+from runtime.core.contract import ACTION, DEPTH, DETECTOR, FRAME, POSE
+from runtime.core.facts import DEPTH_INPUT_SIZE, H2O_OBJECTS, HEATMAP_SIZE, NUM_JOINTS
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.dpt_hybrid import DepthStage
 from sharp_ref.stages import ActionStage, FrameStage, PoseStage

@@ -1,4 +1,4 @@
-"""The tests' side of runtime.parity: judge outputs against a float64 run with bounds from fp32 noise,
+"""The tests' side of runtime.core.parity: judge outputs against a float64 run with bounds from fp32 noise,
 and show each field's margin in the test output (run pytest with -s or -rA to see it)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from runtime import parity as P
+from runtime.core import parity as P
 
 
 def judge_against_float64(stage: str, got: Mapping[str, np.ndarray], torch32: Mapping[str, np.ndarray],

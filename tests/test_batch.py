@@ -408,9 +408,9 @@ def test_jobs_times_threads_never_exceed_the_cpus(models, data, tmp_path, capsys
     assert plan(None, None, 8, True, False) == (None, 1)  # a cluster sizes the pool from its own CPUs
     with pytest.raises(UsageError, match="3 x --threads 3 = 9 threads, more than the 8 CPUs"):
         plan(3, 3, 8, False, False)
-    import runtime.session
+    import runtime.core.cpu
 
-    monkeypatch.setattr(runtime.session, "available_cpus", lambda *a: 2)
+    monkeypatch.setattr(runtime.core.cpu, "available_cpus", lambda *a: 2)
     assert batch(data / "a", "--models", models, "--out", tmp_path / "o", "--jobs", "3") == 1
     assert "--jobs 3 x --threads 1 = 3 threads, more than the 2 CPUs" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -74,7 +74,7 @@ def test_unknown_stage_and_missing_models_are_clear_errors(tmp_path, capsys):
 
 
 def test_report_names_the_cpu_and_its_isa(report):
-    from runtime.cpu import cpu_info
+    from runtime.core.cpu import cpu_info
 
     rep, _ = report
     machine = rep["machine"]
@@ -99,8 +99,8 @@ def test_detector_postprocessing_is_timed_at_25000_candidates(report):
 
 
 def test_synthetic_predictions_have_exactly_n_candidates():
-    from runtime import detection
     from runtime.bench_postprocess import synthetic_predictions
+    from runtime.core import detection
 
     for n, layout in ((25000, "yolo_grid"), (30000, "yolo_grid"), (1000, "clustered")):
         p = synthetic_predictions(n, layout)

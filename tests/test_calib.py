@@ -12,8 +12,8 @@ import pytest
 
 from calib.chessboard import DETECT_MAX_SIDE, CalibrationError, board_points, calibrate, find_corners, parse_pattern
 from calib.cli import main as calib_main
-from calib.intrinsics import Intrinsics, IntrinsicsError
-from runtime.facts import H2O_INTRINSICS
+from runtime.core.facts import H2O_INTRINSICS
+from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -212,7 +212,7 @@ def test_to_json_failure_keeps_old_file(tmp_path, monkeypatch):
     def broken_replace(src, dst):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("calib.intrinsics.os.replace", broken_replace)
+    monkeypatch.setattr("runtime.core.intrinsics.os.replace", broken_replace)
     with pytest.raises(OSError):
         H2O.to_json(path)
     assert path.read_text() == "old" and list(tmp_path.iterdir()) == [path]

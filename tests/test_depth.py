@@ -22,12 +22,20 @@ from torch import nn
 from export.cli import main as export_main
 from export.depth import build as build_depth
 from export.writer import export_stage, run_onnx, write_manifest
-from runtime import contract as C
-from runtime.depth_preprocess import preprocess_depth
+from runtime.core import contract as C
+from runtime.core.resize import preprocess_depth
 from sharp_ref.checkpoints import CheckpointError
 from sharp_ref.dpt_hybrid import (
-    DPTHybrid, DepthStage, SelfAttention, StdConv2dSame, VitLayer, build_dpt_hybrid, fold_weight_standardisation,
-    init_dpt_hybrid, same_padding, standardise_weight,
+    DepthStage,
+    DPTHybrid,
+    SelfAttention,
+    StdConv2dSame,
+    VitLayer,
+    build_dpt_hybrid,
+    fold_weight_standardisation,
+    init_dpt_hybrid,
+    same_padding,
+    standardise_weight,
 )
 from sharp_ref.dpt_loading import midas_to_hf, read_dpt_hybrid_checkpoint, validate_dpt_hybrid_config
 from tests.conftest import SHARED, manifest

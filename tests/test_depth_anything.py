@@ -25,19 +25,24 @@ from torch import nn
 from export.cli import main as export_main
 from export.depth import build as build_depth
 from export.depth_anything import sample_images
-from runtime.parity import NOISE_FACTOR
+from runtime.core.parity import NOISE_FACTOR
 from tests.noise import judge_against_float64
 
 RANGE_FRACTION = 1e-3  # issue 11: the ONNX map within 1e-3 of the map's range of the torch reference
 from export.writer import run_onnx
-from runtime import contract as C
-from runtime.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID, IMAGENET_MEAN, IMAGENET_STD, depth_facts
+from runtime.core import contract as C
+from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID, IMAGENET_MEAN, IMAGENET_STD, depth_facts
 from runtime.models import depth_backend, resample_rule
 from runtime.session import RuntimeModelError
 from sharp_ref.checkpoints import CheckpointError
 from sharp_ref.depth_anything_loading import read_depth_anything_checkpoint, validate_depth_anything_config
 from sharp_ref.depth_anything_v2 import (
-    Attention, DepthAnythingStage, DepthAnythingV2, Layer, build_depth_anything_v2, fix_input_size,
+    Attention,
+    DepthAnythingStage,
+    DepthAnythingV2,
+    Layer,
+    build_depth_anything_v2,
+    fix_input_size,
     resize_position_grid,
 )
 from tests.conftest import SHARED, manifest
@@ -299,7 +304,7 @@ def pillow_bicubic_horizontal_then_vertical(img: np.ndarray, size_wh: tuple[int,
     ((1279, 721), (383, 385)), ((518, 518), (518, 518)), ((3000, 20), (7, 30)),
 ])
 def test_bicubic_resize_equals_pillow_pixel_for_pixel(in_wh, out_wh):
-    from runtime.pil_resize import resize_bicubic_pil
+    from runtime.core.pil_resize import resize_bicubic_pil
 
     rng = np.random.default_rng(in_wh[0] + out_wh[1])
     img = rng.integers(0, 256, (in_wh[1], in_wh[0], 3), dtype=np.uint8)
@@ -310,7 +315,7 @@ def test_bicubic_resize_equals_pillow_pixel_for_pixel(in_wh, out_wh):
 def test_bicubic_hand_worked_upscale_clips_its_overshoot():
     """[0, 255] -> 4 pixels, a = -0.5: centres 0.25..1.75; pixel 1 has normalised weights (0.793, 0.207), so
     255 * 0.207 = 52.8 -> 53; pixels 0 and 3 overshoot to -22.5 and 277.5 and are clipped."""
-    from runtime.pil_resize import resize_bicubic_pil
+    from runtime.core.pil_resize import resize_bicubic_pil
 
     row = np.array([[0, 255]], np.uint8)
     assert resize_bicubic_pil(row, (4, 1)).tolist() == [[0, 53, 202, 255]]
@@ -530,7 +535,7 @@ def da_models(da_export, tmp_path_factory) -> Path:
 
 def test_sharp_run_end_to_end_with_the_depth_anything_file(da_models, made_up, tmp_path, capsys):
     from runtime.cli import main as run_main
-    from runtime.depth_preprocess import preprocess_depth
+    from runtime.core.resize import preprocess_depth
     from runtime.pipeline import load_models
     from runtime.sources import open_source
 
@@ -587,7 +592,7 @@ def test_sharp_bench_times_the_depth_anything_file_beside_its_torch_reference(da
 def test_int8_calibration_feeds_follow_the_depth_file(da_export):
     from calib import quant_data as Q
     from export.variants import model_facts
-    from runtime.depth_preprocess import preprocess_depth
+    from runtime.core.resize import preprocess_depth
 
     frame = np.random.default_rng(0).integers(0, 256, (180, 320, 3), dtype=np.uint8)
     facts = model_facts(da_export / "depth.onnx")
@@ -600,7 +605,7 @@ def test_int8_calibration_feeds_follow_the_depth_file(da_export):
 def test_depth_cache_feeds_the_depth_anything_file_at_its_own_size(da_export, tmp_path):
     import cv2
 
-    from runtime.depth_preprocess import preprocess_depth
+    from runtime.core.resize import preprocess_depth
     from sharp_ref.masking import quantise_depth
     from sharp_ref.training.depth_cache import main as cache_main
 

@@ -21,9 +21,9 @@ from torch import nn
 
 from export import detector as D
 from export.writer import export_stage, run_onnx
-from runtime import contract as C
-from runtime import detection as R
-from runtime.facts import DETECTOR_INPUT_SIZE, H2O_OBJECTS, LETTERBOX_PAD_VALUE
+from runtime.core import contract as C
+from runtime.core import detection as R
+from runtime.core.facts import DETECTOR_INPUT_SIZE, H2O_OBJECTS, LETTERBOX_PAD_VALUE
 from sharp_ref.checkpoints import CheckpointError
 from sharp_ref.yolov7 import build_yolov7, calibration_images, decode_level, to_deploy
 from sharp_ref.yolov7_loading import describe_state_dict, model_from_checkpoint, read_detector_checkpoint

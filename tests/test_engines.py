@@ -15,11 +15,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-import runtime.cpu
-from runtime import drift as D
-from runtime import parity as P
+import runtime.core.cpu
 from runtime.check_cli import main as check_main
 from runtime.cli import main as run_main
+from runtime.core import drift as D
+from runtime.core import parity as P
 from runtime.engines import (
     ENGINES,
     EngineOptions,
@@ -39,9 +39,9 @@ from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, copy_models, tiny_mod
 HAVE_OPENVINO = importlib.util.find_spec("openvino") is not None
 needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason="the openvino extra is not installed "
                                     "(pip install -e '.[openvino]')")
-needs_bf16 = pytest.mark.skipif(not runtime.cpu.has_bf16(), reason="this CPU has neither AMX nor AVX512-BF16")
+needs_bf16 = pytest.mark.skipif(not runtime.core.cpu.has_bf16(), reason="this CPU has neither AMX nor AVX512-BF16")
 SKYLAKE = {"model": "Intel(R) Xeon(R) Gold 6148 CPU @ 2.40GHz", "machine": "x86_64", "integer_dot": "pmaddubsw",
-           "features": {k: k in ("avx2", "avx512f", "avx512bw") for k in runtime.cpu.FEATURE_FLAGS}}
+           "features": {k: k in ("avx2", "avx512f", "avx512bw") for k in runtime.core.cpu.FEATURE_FLAGS}}
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +140,8 @@ def test_judged_bounds_known_answers():
 
 # --- bf16 refusal (no openvino needed: refused before it is imported) -------------------------------------------
 def test_bf16_is_refused_where_the_cpu_has_neither_amx_nor_avx512_bf16(models, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(runtime.cpu, "cpu_info", lambda: SKYLAKE)
-    assert runtime.cpu.has_bf16() is False
+    monkeypatch.setattr(runtime.core.cpu, "cpu_info", lambda: SKYLAKE)
+    assert runtime.core.cpu.has_bf16() is False
     out = tmp_path / "out"
     rc, err = sharp_run(capsys, models, out, "--provider", "openvino", "--precision-hint", "bf16")
     lines = err.strip().splitlines()
@@ -153,8 +153,8 @@ def test_bf16_is_refused_where_the_cpu_has_neither_amx_nor_avx512_bf16(models, t
     assert check_main([str(models), "--provider", "openvino", "--precision-hint", "bf16"]) == 1
     assert "needs a CPU with AMX or AVX512-BF16" in capsys.readouterr().err
     features = dict(SKYLAKE["features"], avx512_bf16=True)  # Cooper Lake: AVX512-BF16 without AMX
-    monkeypatch.setattr(runtime.cpu, "cpu_info", lambda: {**SKYLAKE, "features": features})
-    assert runtime.cpu.has_bf16() and OV.bf16_refusal() is None
+    monkeypatch.setattr(runtime.core.cpu, "cpu_info", lambda: {**SKYLAKE, "features": features})
+    assert runtime.core.cpu.has_bf16() and OV.bf16_refusal() is None
 
 
 def test_a_missing_openvino_package_is_one_clear_error(models, tmp_path, capsys, monkeypatch):
@@ -194,7 +194,7 @@ def test_openvino_outputs_equal_onnxruntime_within_fp32_tolerances(ov_pair):
             # presence is a softmax of handedness logits (fp32 parity bound ~1e-4 logit), rounded to 1e-6
             assert abs(hx["presence"] - hy["presence"]) <= 1e-4 and hx["present"] == hy["present"]
             # uv/xyz come from the in-graph soft-argmax, whose 16,384-term sums OpenVINO orders differently
-            # (runtime.parity.REDUCTION_FIELDS): measured 0.1 px / 0.09 mm here, far inside the 2 px / 20 mm
+            # (runtime.core.parity.REDUCTION_FIELDS): measured 0.1 px / 0.09 mm here, far inside the 2 px / 20 mm
             assert np.abs(np.subtract(hx["uv"], hy["uv"])).max() <= 0.5
             assert np.abs(np.subtract(hx["xyz_mm"], hy["xyz_mm"])).max() <= 0.5
         assert (x["object"] is None) == (y["object"] is None)
@@ -333,7 +333,7 @@ def test_bench_times_every_stage_under_each_engine_side_by_side(models, tmp_path
 
     from runtime.bench import main as bench_main
 
-    labels = "cpu,openvino" + (",openvino-bf16" if runtime.cpu.has_bf16() else "")
+    labels = "cpu,openvino" + (",openvino-bf16" if runtime.core.cpu.has_bf16() else "")
     rc = bench_main(["--models", str(models), "--providers", labels, "--stages", "pose,action", "--runs", "3",
                      "--warmup", "1", "--quick-peak", "--out", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")])
     assert rc == 0

@@ -18,8 +18,8 @@ import pytest
 import torch
 
 from export.samples import action_inputs, pose_inputs
-from runtime import contract as C
-from runtime.facts import IMAGENET_MEAN, IMAGENET_STD, stage_facts
+from runtime.core import contract as C
+from runtime.core.facts import IMAGENET_MEAN, IMAGENET_STD, stage_facts
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.effhandegonet3d import build_effhandegonet3d
 
@@ -161,8 +161,9 @@ def test_untrained_export_says_so_loudly(tmp_path, capsys):
 
 
 def test_unused_input_is_restored_by_the_exporter():
-    from export.writer import restore_inputs
     from onnx import TensorProto, helper
+
+    from export.writer import restore_inputs
 
     g = helper.make_graph([helper.make_node("Identity", ["image"], ["logits"])], "g",
                           [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1])],

@@ -18,8 +18,8 @@ import torch
 from export.frame import build, frame_inputs
 from export.stage import float64_twin
 from export.writer import export_stage
-from runtime import contract as C
-from runtime.facts import DEFAULT_THRESHOLD
+from runtime.core import contract as C
+from runtime.core.facts import DEFAULT_THRESHOLD
 from tests.noise import judge_against_float64
 
 pytestmark = pytest.mark.slow  # full-size depth + pose graphs

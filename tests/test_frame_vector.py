@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from runtime.facts import FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH
-from runtime.frame_vector import frame_vector, sample_indices
+from runtime.core.facts import FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH
+from runtime.core.frame_vector import frame_vector, sample_indices
 
 
 def test_layout_covers_135_numbers_without_gaps():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.facts import H2O_INTRINSICS
+from runtime.core.facts import H2O_INTRINSICS
 from sharp_ref.geometry import intrinsics_matrix, lift, project, soft_argmax, to_pixels
 
 

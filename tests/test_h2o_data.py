@@ -8,12 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.facts import H2O_INTRINSICS
-from runtime.frame_vector import sample_indices
+from runtime.core.facts import H2O_INTRINSICS
+from runtime.core.frame_vector import sample_indices
 from sharp_ref import h2o
 from sharp_ref.geometry import lift
-from sharp_ref.training.augment import (PoseAugmentation, PoseSample, augment_pose, random_resized_crop_box, rotate,
-                                        rotate_clip, vanish)
+from sharp_ref.training.augment import (
+    PoseAugmentation,
+    PoseSample,
+    augment_pose,
+    random_resized_crop_box,
+    rotate,
+    rotate_clip,
+    vanish,
+)
 from sharp_ref.training.datasets import ActionClips, PoseFrames, heatmap_targets
 from sharp_ref.training.synthetic_h2o import ACTION_LABELS, make_synthetic_h2o
 

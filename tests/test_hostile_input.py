@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.session import available_cpus
+from runtime.core.cpu import available_cpus
 from tests.model_fixtures import ROOT, SAMPLE_CAM, SAMPLE_VIDEO, copy_models, tiny_models
 
 TIMEOUT_S = 300
@@ -431,7 +431,7 @@ def test_dead_pid_is_dead():
 
 # --- the atomic-output mechanism, directly -----------------------------------------------------------
 def test_exclusive_create_never_follows_a_planted_link(tmp_path):
-    from runtime.atomic import open_exclusive
+    from runtime.core.atomic import open_exclusive
 
     victim = tmp_path / "victim"
     victim.write_text("precious")
@@ -442,7 +442,7 @@ def test_exclusive_create_never_follows_a_planted_link(tmp_path):
 
 
 def test_stale_staging_cleared_only_when_ours_and_dead(tmp_path):
-    from runtime.atomic import Staging, clear_stale_staging
+    from runtime.core.atomic import Staging, clear_stale_staging
 
     dead = tmp_path / f".sharp-staging.{DEAD_PID}.abc"
     dead.mkdir()

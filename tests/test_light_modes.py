@@ -7,7 +7,7 @@ import json
 import pytest
 
 from runtime.cli import main
-from runtime.frame_vector import sample_indices
+from runtime.core.frame_vector import sample_indices
 from runtime.light import FrameSchedule, planned_frames
 from runtime.windows import Segment
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, tiny_models

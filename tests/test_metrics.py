@@ -1,4 +1,4 @@
-"""runtime.metrics against answers worked out by hand."""
+"""runtime.core.metrics against answers worked out by hand."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from runtime.metrics import HandErrorAccumulator, handedness_present, joint_errors, mpjpe, top1_accuracy
+from runtime.core.metrics import HandErrorAccumulator, handedness_present, joint_errors, mpjpe, top1_accuracy
 
 
 def offset(gt: np.ndarray, left: tuple[float, float, float], right: tuple[float, float, float]) -> np.ndarray:
@@ -96,6 +96,6 @@ def test_top1_accuracy():
 
 
 def test_metrics_import_without_torch():
-    code = "import sys, runtime.metrics; print('torch' in sys.modules)"
+    code = "import sys, runtime.core.metrics; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

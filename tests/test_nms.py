@@ -1,7 +1,7 @@
 """Bounded compiled detector NMS: the runtime's selection equals the reference's (official YOLOv7) exactly.
 
 The reference is `sharp_ref.yolov7_nms` (torch, torchvision's arithmetic); the runtime is
-`runtime.detection.non_max_suppression` (numpy candidates + onnxruntime's NonMaxSuppression kernel).
+`runtime.core.detection.non_max_suppression` (numpy candidates + onnxruntime's NonMaxSuppression kernel).
 Equal means the same rows in the same order, bit for bit: kept boxes, scores and classes.
 """
 
@@ -15,9 +15,9 @@ import onnx
 import pytest
 import torch
 
-from runtime import detection as R
-from runtime import nms
-from runtime.facts import DETECTOR_CLASS_OFFSET, DETECTOR_MAX_DETECTIONS, DETECTOR_MAX_NMS_CANDIDATES, stage_facts
+from runtime.core import detection as R
+from runtime.core import nms
+from runtime.core.facts import DETECTOR_CLASS_OFFSET, DETECTOR_MAX_DETECTIONS, DETECTOR_MAX_NMS_CANDIDATES, stage_facts
 from runtime.models import DetectorModel
 from runtime.session import RuntimeModelError
 from sharp_ref import yolov7_nms as ref

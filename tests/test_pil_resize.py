@@ -1,4 +1,4 @@
-"""runtime.pil_resize against Pillow itself (a test-only oracle) and against answers worked out by hand.
+"""runtime.core.pil_resize against Pillow itself (a test-only oracle) and against answers worked out by hand.
 
 Pillow 13.0 may run the vertical pass first when the height shrinks markedly more than the width; the
 authors' Pillow (and this module) always run the horizontal pass first. Shapes where the versions can
@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-import runtime.pil_resize as pil_resize
-from runtime.depth_preprocess import preprocess_depth
-from runtime.pil_resize import axis_weights, resize_bilinear_pil
+import runtime.core.pil_resize as pil_resize
+from runtime.core.pil_resize import axis_weights, resize_bilinear_pil
+from runtime.core.resize import preprocess_depth
 
 Image = pytest.importorskip("PIL.Image", reason="Pillow is the test oracle (dev extra)")
 

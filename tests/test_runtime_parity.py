@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.intrinsics import Intrinsics
 from runtime.cli import main
+from runtime.core.intrinsics import Intrinsics
 from sharp_ref.pipeline import ReferencePipeline, TorchDetector
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, tiny_models
 
@@ -147,7 +147,6 @@ def test_real_pose_network_matches_reference(tmp_path, exported, authors_checkpo
 
     from export.detector import build as build_detector
     from export.writer import export_stage
-
     from sharp_ref.action_transformer import build_action_transformer
     from sharp_ref.effhandegonet3d import build_effhandegonet3d
     from sharp_ref.stages import ActionStage, PoseStage

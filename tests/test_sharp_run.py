@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from runtime.cli import main
-from runtime.facts import H2O_ACTIONS, H2O_OBJECTS
-from runtime.frame_vector import sample_indices
+from runtime.core.cpu import available_cpus, cgroup_cpu_limit
+from runtime.core.facts import H2O_ACTIONS, H2O_OBJECTS
+from runtime.core.frame_vector import sample_indices
 from runtime.outputs import FINAL_NAMES
 from runtime.progress import format_seconds, render_line
-from runtime.session import available_cpus, cgroup_cpu_limit
 from runtime.windows import FixedSegments, Segment, SegmentsError, SlidingWindows, parse_segments
 from tests.model_fixtures import ROOT, SAMPLE_CAM, SAMPLE_VIDEO, copy_models, tiny_models
 
@@ -243,7 +243,7 @@ def test_shared_h2o_lists_parse():
 
 def test_lens_distortion_is_removed_from_xyz():
     """A 3D point distorted into pixels by OpenCV comes back from (uv, z) through undistorted_xyz."""
-    from calib.intrinsics import Intrinsics
+    from runtime.core.intrinsics import Intrinsics
     from runtime.models import Hands
     from runtime.pipeline import undistorted_xyz
 

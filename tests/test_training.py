@@ -20,12 +20,14 @@ import torch
 from sharp_ref import h2o
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D
-from sharp_ref.training import LAST_NAME, BEST_NAME, read_metrics, save_best, step_lr
+from sharp_ref.training import BEST_NAME, LAST_NAME, read_metrics, save_best, step_lr
 from sharp_ref.training.cli import eval_main, train_main
 from sharp_ref.training.losses import SharpPoseLoss, iou_loss
 from sharp_ref.training.synthetic_h2o import make_synthetic_h2o
-from sharp_ref.training.train_action import AUTHORS_MILESTONES as ACTION_MILESTONES, ActionTrainConfig, train_action
-from sharp_ref.training.train_pose import AUTHORS_MILESTONES as POSE_MILESTONES, PoseTrainConfig, build_pose_model, train_pose
+from sharp_ref.training.train_action import AUTHORS_MILESTONES as ACTION_MILESTONES
+from sharp_ref.training.train_action import ActionTrainConfig, train_action
+from sharp_ref.training.train_pose import AUTHORS_MILESTONES as POSE_MILESTONES
+from sharp_ref.training.train_pose import PoseTrainConfig, build_pose_model, train_pose
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 POSE_EPOCHS = 18
@@ -274,7 +276,7 @@ def test_depth_cache_writes_authors_pngs_and_skips_done(synth, tmp_path):
     for f in frames:
         (root / f.sibling(h2o.DEPTH_CACHE_DIR, ".png")).unlink()
     assert main([str(root), "--onnx", str(onnx_path), "--split", "test", "--quiet"]) == 0
-    from runtime.depth_preprocess import preprocess_depth
+    from runtime.core.resize import preprocess_depth
     from sharp_ref.h2o import read_rgb
 
     for f in frames:

@@ -10,9 +10,9 @@ import pytest
 from onnx import TensorProto, helper
 
 from export.int8_format import DEFAULT_FORMAT, FORMATS, INT16_MAX
-from runtime import contract as C
-from runtime import cpu
 from runtime import validated_cpu as VC
+from runtime.core import contract as C
+from runtime.core import cpu
 
 SAPPHIRE_RAPIDS = {"model": "Intel(R) Xeon(R) Platinum 8480+", "machine": "x86_64", "integer_dot": "vnni",
                    "features": {**{k: True for k in cpu.FEATURE_FLAGS}, "neon": False, "arm_dotprod": False}}
@@ -22,7 +22,7 @@ SKYLAKE_SP = {"model": "Intel(R) Xeon(R) Gold 6148 CPU @ 2.40GHz", "machine": "x
 
 @pytest.fixture
 def on_cpu(monkeypatch):
-    """Pretend to run on the given CPU (runtime.cpu.cpu_info is what every check reads)."""
+    """Pretend to run on the given CPU (runtime.core.cpu.cpu_info is what every check reads)."""
     def use(info: dict) -> None:
         monkeypatch.setattr(cpu, "cpu_info", lambda: info)
     return use

@@ -28,10 +28,10 @@ from calib import quant_data as Q
 from export import variants as V
 from export.int8_format import DEFAULT_FORMAT
 from export.writer import ExportError, export_stage, write_manifest
-from runtime.contract import META_PRECISION
-from runtime import contract as C
-from runtime.cpu import cpu_info
-from runtime.facts import CLIP_LENGTH, DEFAULT_THRESHOLD, FRAME_VECTOR_LENGTH, H2O_INTRINSICS
+from runtime.core import contract as C
+from runtime.core.contract import META_PRECISION
+from runtime.core.cpu import cpu_info
+from runtime.core.facts import CLIP_LENGTH, DEFAULT_THRESHOLD, FRAME_VECTOR_LENGTH, H2O_INTRINSICS
 from tests.drift_margins import check_drift
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, tiny_stages
 
@@ -336,8 +336,8 @@ def test_runtime_opens_the_variant_folder_unchanged(tiny_variant_dir):
 
 def test_sharp_run_warns_once_when_this_cpu_lacks_a_validated_feature(tiny_variant_dir, tmp_path, monkeypatch,
                                                                      capsys):
-    from runtime import cpu
     from runtime.cli import main as sharp_run
+    from runtime.core import cpu
 
     out, precision, _ = tiny_variant_dir
     # the tiny variants are forced beyond their drift bounds, so their canaries fail by design: --verify never
@@ -349,7 +349,7 @@ def test_sharp_run_warns_once_when_this_cpu_lacks_a_validated_feature(tiny_varia
     assert check["warning"] is None and len(check["files"]) == 4 and not any(f["missing"] for f in check["files"])
     had = sorted(k for k, v in cpu_info()["features"].items() if v)
     if not had:
-        pytest.skip("this CPU has none of runtime.cpu.FEATURE_FLAGS, so no CPU can lack one of them")
+        pytest.skip("this CPU has none of runtime.core.cpu.FEATURE_FLAGS, so no CPU can lack one of them")
     bare = {"model": "a CPU without any listed ISA extension", "machine": "x86_64", "integer_dot": "unknown",
             "features": {k: False for k in cpu.FEATURE_FLAGS}}
     monkeypatch.setattr(cpu, "cpu_info", lambda: bare)

@@ -16,13 +16,12 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from runtime import contract as C
-from runtime import parity as P
 from runtime.check_cli import check_folder
 from runtime.check_cli import main as check_main
 from runtime.cli import main as run_main
-from runtime.verify import (Canary, canary_metrics, encode_canary, needs_verification, read_canary,
-                            VerificationError)
+from runtime.core import contract as C
+from runtime.core import parity as P
+from runtime.verify import Canary, VerificationError, canary_metrics, encode_canary, needs_verification, read_canary
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, copy_models, tiny_models
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from export.weights import WeightsError
-from runtime.atomic import temp_beside
+from runtime.core.atomic import temp_beside
 
 CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin", ".safetensors", ".pth.tar")
 PREFERRED = ("checkpoint_best.pth", "final.pth", "checkpoint.pth", "model.pth")

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from export.weights import WeightsError
-from runtime.atomic import atomic_write_text
+from runtime.core.atomic import atomic_write_text
 
 LOCK_NAME = "weights.lock.json"
 FORMAT = "sharp-edge weights lock 1"

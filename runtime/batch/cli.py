@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     from runtime.batch.engines import EngineRequest, engine
     from runtime.batch.job import base_row, namespace, plain, run_option_names, worker_config
     from runtime.cli import check_options, load_run_models
-    from runtime.session import available_cpus
+    from runtime.core.cpu import available_cpus
     from runtime.windows import SlidingWindows
 
     _validate(args)

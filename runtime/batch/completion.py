@@ -16,7 +16,7 @@ import json
 import os
 from pathlib import Path
 
-from runtime.atomic import atomic_write_text
+from runtime.core.atomic import atomic_write_text
 
 DONE_NAME = "batch-done.json"
 RECORD_FORMAT = "sharp-batch completion record"

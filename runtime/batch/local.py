@@ -151,7 +151,7 @@ class _Pool:
 
 
 def run(request: EngineRequest) -> dict:
-    from runtime.session import available_cpus
+    from runtime.core.cpu import available_cpus
 
     cpus = available_cpus()
     size = max(1, min(request.workers or cpus // request.threads, len(request.jobs)))

@@ -70,7 +70,7 @@ def _run(request: EngineRequest) -> dict:
     import ray.data
 
     from runtime.cli import Interrupted
-    from runtime.session import available_cpus
+    from runtime.core.cpu import available_cpus
 
     if request.address:
         ray.init(address=request.address, log_to_driver=False, logging_level=logging.ERROR)

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from runtime.atomic import atomic_write_text
+from runtime.core.atomic import atomic_write_text
 from runtime.progress import BAR_WIDTH, StatusLine, format_seconds
 
 REPORT_JSON = "batch.json"

@@ -16,7 +16,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.cpu import cpu_info
+from runtime.core.cpu import cpu_info
 
 CACHE_FOLDER = ".sharp-cache"
 

@@ -105,7 +105,7 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
             "refusing to fall back silently (check the GPU driver and CUDA/TensorRT libraries)"
         )
     meta = dict(sess.get_modelmeta().custom_metadata_map)
-    from runtime import contract as C
+    from runtime.core import contract as C
 
     return OpenedModel(session=sess, metadata=meta, providers=list(active),
                        engine=describe_engine(choice, meta.get(C.META_PRECISION, "fp32")))

@@ -51,8 +51,8 @@ def version() -> str:
 
 
 def bf16_refusal() -> str | None:
-    """Why bf16 cannot run here, or None where it can (runtime.cpu.has_bf16: AMX or AVX512-BF16)."""
-    from runtime.cpu import cpu_info, has_bf16
+    """Why bf16 cannot run here, or None where it can (runtime.core.cpu.has_bf16: AMX or AVX512-BF16)."""
+    from runtime.core.cpu import cpu_info, has_bf16
 
     if has_bf16():
         return None
@@ -91,7 +91,7 @@ def _io(ports, declared: dict[str, list]) -> list[IOInfo]:
 
 def _declared_shapes(metadata: dict[str, str]) -> dict[str, list]:
     """name -> shape from the file's `sharp.io` (symbolic dims by name), for inputs and outputs alike."""
-    from runtime import contract as C
+    from runtime.core import contract as C
 
     try:
         io = json.loads(metadata.get(C.META_IO, "{}"))

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 import numpy as np
 
-from runtime.atomic import atomic_path, atomic_write_text  # noqa: F401 (re-exported for training modules)
+from runtime.core.atomic import atomic_path, atomic_write_text  # noqa: F401 (re-exported for training modules)
 
 BEST_NAME = "checkpoint_best.pth"
 LAST_NAME = "last.pth"

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from runtime.facts import FRAME_VECTOR_LAYOUT, JOINTS_PER_HAND
+from runtime.core.facts import FRAME_VECTOR_LAYOUT, JOINTS_PER_HAND
 
 # --- hands -----------------------------------------------------------------------------------------
 

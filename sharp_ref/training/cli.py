@@ -115,7 +115,7 @@ def eval_parser() -> argparse.ArgumentParser:
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from calib.intrinsics import IntrinsicsError
+    from runtime.core.intrinsics import IntrinsicsError
     from sharp_ref.h2o import H2OError
     from sharp_ref.training import TrainingError
 

@@ -13,11 +13,26 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from runtime.facts import CLIP_LENGTH, HEATMAP_SIZE, IMAGENET_MEAN, IMAGENET_STD, JOINTS_PER_HAND, NUM_JOINTS, POSE_INPUT_SIZE
-from runtime.frame_vector import sample_indices
+from runtime.core.facts import (
+    CLIP_LENGTH,
+    HEATMAP_SIZE,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    JOINTS_PER_HAND,
+    NUM_JOINTS,
+    POSE_INPUT_SIZE,
+)
+from runtime.core.frame_vector import sample_indices
 from sharp_ref import h2o
 from sharp_ref.masking import authors_mask
-from sharp_ref.training.augment import ActionAugmentation, PoseAugmentation, PoseSample, augment_clip, augment_pose, resize
+from sharp_ref.training.augment import (
+    ActionAugmentation,
+    PoseAugmentation,
+    PoseSample,
+    augment_clip,
+    augment_pose,
+    resize,
+)
 
 TRAIN_THRESHOLDS = (0, 120)  # drawn per sample; 0 = unmasked
 EVAL_THRESHOLDS = (120,)

@@ -18,9 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.atomic import atomic_path
-
-from runtime.depth_preprocess import preprocess_depth
+from runtime.core.atomic import atomic_path
+from runtime.core.resize import preprocess_depth
 from sharp_ref import h2o
 from sharp_ref.masking import quantise_depth
 
@@ -32,7 +31,7 @@ def onnx_depth(path: Path) -> tuple[DepthFn, PrepareFn]:
     """The file's depth function and its frame preparation (size and resize rule from its sharp.facts)."""
     import json
 
-    from runtime.contract import META_FACTS
+    from runtime.core.contract import META_FACTS
     from runtime.models import depth_input
     from sharp_ref.training.evaluate import onnx_session
 

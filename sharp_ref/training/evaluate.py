@@ -18,10 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.facts import CLIP_LENGTH, JOINTS_PER_HAND, POSE_INPUT_SIZE
-from runtime.frame_vector import sample_indices
+from runtime.core.facts import CLIP_LENGTH, JOINTS_PER_HAND, POSE_INPUT_SIZE
+from runtime.core.frame_vector import sample_indices
+from runtime.core.metrics import HandErrorAccumulator, handedness_present, top1_accuracy
 from runtime.h2o import SUBMISSION_MODALITY, SUBMISSION_NAME, write_submission  # noqa: F401 (the format, torch-free)
-from runtime.metrics import HandErrorAccumulator, handedness_present, top1_accuracy
 from sharp_ref import h2o
 from sharp_ref.training import TrainingError, progress
 

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.facts import JOINTS_PER_HAND
+from runtime.core.facts import JOINTS_PER_HAND
 
 HANDEDNESS_WEIGHT = 0.02
 HANDS_WEIGHT = 0.98

@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.facts import DEPTH_INPUT_SIZE, H2O_FRAME_SIZE, H2O_INTRINSICS
+from runtime.core.facts import DEPTH_INPUT_SIZE, H2O_FRAME_SIZE, H2O_INTRINSICS
 from sharp_ref import h2o
 from sharp_ref.masking import quantise_depth
 

@@ -18,14 +18,25 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from runtime.facts import POSE_INPUT_SIZE
-from runtime.metrics import HandErrorAccumulator
+from runtime.core.facts import POSE_INPUT_SIZE
+from runtime.core.metrics import HandErrorAccumulator
 from sharp_ref import h2o
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D, build_effhandegonet3d
 from sharp_ref.efficientnet_v2 import HEAD_CH
 from sharp_ref.geometry import lift, soft_argmax, to_pixels
-from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, progress, restore,
-                                save_best, save_last, set_lr, start_run, step_lr)
+from sharp_ref.training import (
+    METRICS_NAME,
+    MetricsLog,
+    TrainingError,
+    load_last,
+    progress,
+    restore,
+    save_best,
+    save_last,
+    set_lr,
+    start_run,
+    step_lr,
+)
 from sharp_ref.training.augment import PoseAugmentation
 from sharp_ref.training.datasets import PoseFrames
 from sharp_ref.training.losses import SharpPoseLoss

@@ -185,7 +185,7 @@ class Staging:
 
     def path(self, name: str) -> Path:
         """The staged path of final name `name` (a plain file name), for a writer that opens it itself."""
-        from runtime.validate import plain_file_name
+        from runtime.core.validate import plain_file_name
 
         if self.dir is None:
             raise RuntimeError("Staging.open() first")

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.facts import JOINTS_PER_HAND, NUM_JOINTS
+from runtime.core.facts import JOINTS_PER_HAND, NUM_JOINTS
 
 
 def joint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:

@@ -146,7 +146,7 @@ META_IO = "sharp.io"  # JSON: the contract's inputs and outputs
 META_PRECISION = "sharp.precision"  # "fp32", "fp16" or "int8" (variants from export.variants)
 META_VALIDATED_CPU = "sharp.validated_cpu"  # 1.1: JSON, variants only: the CPU their drift was measured on
 META_INT8_FORMAT = "sharp.int8_format"  # 1.1: JSON, int8 only: export.int8_format.Int8Format.describe()
-# 1.1: depth facts add "backend" (runtime.facts.DEPTH_BACKENDS) and "resample" (RESAMPLE_RULES); without them a
+# 1.1: depth facts add "backend" (runtime.core.facts.DEPTH_BACKENDS) and "resample" (RESAMPLE_RULES); without them a
 # 1.1: depth file is DPT-Hybrid and its resize rule comes from its exact "resize" text (LEGACY_RESAMPLE).
 UNTRAINED = "untrained"
 REQUIRED_META = (META_STAGE, META_CONTRACT, META_WEIGHTS, META_UNTRAINED, META_FACTS, META_VERSIONS, META_IO)

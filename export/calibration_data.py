@@ -16,9 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calib.intrinsics import Intrinsics
-from runtime.depth_preprocess import preprocess_depth
-from runtime.facts import (
+from runtime.core.facts import (
     CLIP_LENGTH,
     DEFAULT_THRESHOLD,
     DEPTH_INPUT_SIZE,
@@ -28,7 +26,9 @@ from runtime.facts import (
     H2O_OBJECTS,
     POSE_INPUT_SIZE,
 )
-from runtime.frame_vector import frame_vector, sample_indices
+from runtime.core.frame_vector import frame_vector, sample_indices
+from runtime.core.intrinsics import Intrinsics
+from runtime.core.resize import preprocess_depth
 from runtime.models import depth_input
 from runtime.sources import SourceError, open_source
 
@@ -197,7 +197,7 @@ def synthetic_action_feeds(num_clips: int, seed: int = SYNTHETIC_SEED) -> list[F
 
 def detector_feeds(frames: Sequence[np.ndarray]) -> list[Feeds]:
     """detector.onnx `images`: the runtime's letterbox to 640x640, RGB / 255."""
-    from runtime.detection import preprocess
+    from runtime.core.detection import preprocess
 
     return [{"images": preprocess([f])[0]} for f in frames]
 

@@ -3,8 +3,8 @@
 Letterbox a frame into the detector input, run class-aware NMS on the decoded predictions, map boxes
 back to the frame, and choose SHARP's manipulated object for the frame vector. The arithmetic follows
 the official YOLOv7 `detect.py` path (letterbox, `non_max_suppression`, `scale_coords`) so boxes match
-what the SHARP authors fed their action model. NMS runs in compiled code (`runtime.nms`) and is bounded
-as YOLOv7's: at most 30,000 candidates in, 300 detections out (`runtime.facts`).
+what the SHARP authors fed their action model. NMS runs in compiled code (`runtime.core.nms`) and is bounded
+as YOLOv7's: at most 30,000 candidates in, 300 detections out (`runtime.core.facts`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from runtime.facts import (
+from runtime.core.facts import (
     DETECTOR_CLASS_OFFSET,
     DETECTOR_CONF_THRESHOLD,
     DETECTOR_INPUT_SIZE,
@@ -26,7 +26,7 @@ from runtime.facts import (
     H2O_OBJECTS,
     LETTERBOX_PAD_VALUE,
 )
-from runtime.nms import best_first, greedy_nms
+from runtime.core.nms import best_first, greedy_nms
 
 MAX_DETECTIONS = DETECTOR_MAX_DETECTIONS  # names the exporter uses
 MAX_NMS_CANDIDATES = DETECTOR_MAX_NMS_CANDIDATES

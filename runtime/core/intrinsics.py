@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.atomic import atomic_write_text
+from runtime.core.atomic import atomic_write_text
 
 REQUIRED_KEYS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "width", "height")
 OPTIONAL_KEYS: tuple[str, ...] = ("skew", "dist")
@@ -263,7 +263,7 @@ class Intrinsics:
 
 def _read_text(path: str | os.PathLike) -> str:
     """A camera file's text: a regular file of at most CAMERA_FILE_CAP bytes, UTF-8."""
-    from runtime.validate import CAMERA_FILE_CAP, InputFileError, read_text_capped
+    from runtime.core.validate import CAMERA_FILE_CAP, InputFileError, read_text_capped
 
     try:
         return read_text_capped(path, CAMERA_FILE_CAP, "camera file")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.facts import DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD
+from runtime.core.facts import DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD
 
 
 @dataclass(frozen=True)

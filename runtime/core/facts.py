@@ -52,7 +52,7 @@ DEPTH_RESIZE = "PIL BILINEAR squash to 384x384, antialiased when shrinking, hori
 # 1.1: a depth file names its backend and its resize rule as machine-readable facts ("backend",
 # "resample"); a file without them is DPT-Hybrid (every 1.0 depth file is) and its rule is looked up from
 # its "resize" text in LEGACY_RESAMPLE. Resize rules: "pil_bilinear" / "pil_bicubic" are Pillow's
-# antialiased BILINEAR / BICUBIC squash (runtime.pil_resize, bit-exact), "cv2_linear" cv2.INTER_LINEAR.
+# antialiased BILINEAR / BICUBIC squash (runtime.core.pil_resize, bit-exact), "cv2_linear" cv2.INTER_LINEAR.
 RESAMPLE_RULES: tuple[str, ...] = ("pil_bilinear", "pil_bicubic", "cv2_linear")
 LEGACY_RESAMPLE: dict[str, str] = {DEPTH_RESIZE: "pil_bilinear"}  # any other 1.0 text: "cv2_linear"
 DPT_HYBRID = "dpt-hybrid"

@@ -3,7 +3,7 @@
 DPT-Hybrid as SHARP ran it (Hugging Face DPTFeatureExtractor for Intel/dpt-hybrid-midas) squashes the
 whole uint8 RGB frame to 384x384 (no aspect kept, no crop or pad) with PIL's BILINEAR resize, which
 antialiases when shrinking, and then normalises (x/255 - 0.5)/0.5. The default here reproduces that
-resize bit for bit without Pillow (`runtime.pil_resize`), so depth.onnx sees exactly the authors' input;
+resize bit for bit without Pillow (`runtime.core.pil_resize`), so depth.onnx sees exactly the authors' input;
 OpenCV's INTER_LINEAR samples only the 2x2 nearest pixels and gives a sharper, different image.
 The normalisation lives in the graph (depth.onnx and `sharp_ref.dpt_hybrid.DepthStage` both apply
 it), so this function stops at RGB in [0,1].
@@ -19,8 +19,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from runtime.facts import DEPTH_INPUT_SIZE
-from runtime.pil_resize import resize_bicubic_pil, resize_bilinear_pil
+from runtime.core.facts import DEPTH_INPUT_SIZE
+from runtime.core.pil_resize import resize_bicubic_pil, resize_bilinear_pil
 
 Resample = Literal["pil_bilinear", "pil_bicubic", "cv2_linear"]
 

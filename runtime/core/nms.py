@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 import onnxruntime as ort
 
-from runtime.onnx_bytes import FLOAT, INT64, model, node, value_info
+from runtime.core.onnx_bytes import FLOAT, INT64, model, node, value_info
 
 _INPUTS = ("boxes", "scores", "max_keep", "iou_threshold")
 

@@ -46,7 +46,7 @@ def thread_count(value: int | None, oversubscribe: bool = False, option: str = "
 
     Beyond the CPUs only with `oversubscribe`, and never beyond OVERSUBSCRIBE_FACTOR per CPU.
     """
-    from runtime.session import available_cpus  # imports onnxruntime: only when threads are asked for
+    from runtime.core.cpu import available_cpus  # imports onnxruntime: only when threads are asked for
 
     if value is None:
         return None

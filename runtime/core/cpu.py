@@ -7,6 +7,8 @@ Export records these features in the manifest and metadata; the runtime compares
 
 from __future__ import annotations
 
+import math
+import os
 import platform
 from functools import lru_cache
 from pathlib import Path
@@ -77,3 +79,41 @@ def isa_summary() -> dict[str, bool]:
     f = cpu_info()["features"]
     return {"avx2": f["avx2"], "avx512": f["avx512f"], "vnni": bool(f["avx512_vnni"] or f["avx_vnni"]),
             "amx": bool(f["amx_int8"] or f["amx_bf16"])}
+
+
+# --- threads ---------------------------------------------------------------------------------------
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+
+
+def cgroup_cpu_limit(root: Path = CGROUP_ROOT) -> float | None:
+    """CPUs allowed by the cgroup quota (v2 cpu.max or v1 cfs quota/period), or None when unlimited."""
+    try:
+        quota, period = (root / "cpu.max").read_text().split()[:2]
+        if quota != "max" and float(period) > 0:
+            return float(quota) / float(period)
+        return None
+    except (OSError, ValueError):
+        pass
+    try:
+        quota_us = float((root / "cpu" / "cpu.cfs_quota_us").read_text())
+        period_us = float((root / "cpu" / "cpu.cfs_period_us").read_text())
+        if quota_us > 0 and period_us > 0:
+            return quota_us / period_us
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def available_cpus(cgroup_root: Path = CGROUP_ROOT) -> int:
+    """CPUs this process may actually use: its affinity mask, capped by a cgroup CPU quota (at least 1).
+
+    os.cpu_count() reports the host's cores, which in a container or under taskset oversubscribes.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    limit = cgroup_cpu_limit(cgroup_root)
+    if limit is not None:
+        cpus = min(cpus, max(1, math.ceil(limit)))
+    return max(1, cpus)

@@ -1,6 +1,6 @@
 """Frame vectors (135 numbers a frame) and the 20-frame clip sampling rule, torch-free.
 
-Shared by the runtime, the reference pipeline and training, so the layout in `runtime.facts`
+Shared by the runtime, the reference pipeline and training, so the layout in `runtime.core.facts`
 has exactly one implementation.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, JOINTS_PER_HAND
+from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, JOINTS_PER_HAND
 
 _L = FRAME_VECTOR_LAYOUT
 
