@@ -21,7 +21,7 @@ import statistics
 import time
 from pathlib import Path
 
-from calib import quant_data as Q
+from export import calibration_data as Q
 from export import variants as V
 from export.int8_format import FORMATS
 from runtime.core.cpu import cpu_info

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from calib import quant_data as Q
+from export import calibration_data as Q
 from export.int8_format import DEFAULT_FORMAT, Int8Format, weights_outside_range
 from export.writer import ExportError
 from runtime.core.contract import META_FACTS

@@ -590,7 +590,7 @@ def test_sharp_bench_times_the_depth_anything_file_beside_its_torch_reference(da
 
 
 def test_int8_calibration_feeds_follow_the_depth_file(da_export):
-    from calib import quant_data as Q
+    from export import calibration_data as Q
     from export.variants import model_facts
     from runtime.core.resize import preprocess_depth
 

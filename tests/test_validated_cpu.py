@@ -144,7 +144,7 @@ def test_real_layers_clip_with_8bit_weights_and_never_in_the_default_format():
     CPU without VNNI; the default format's weights stay in [-64, 64], so no pair can."""
     import argparse
 
-    from calib import quant_data as Q
+    from export import calibration_data as Q
     from export import variants as V
     from export.action import build
     from export.int8_format import weights_outside_range

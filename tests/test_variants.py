@@ -24,7 +24,7 @@ import onnxruntime
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from calib import quant_data as Q
+from export import calibration_data as Q
 from export import variants as V
 from export.int8_format import DEFAULT_FORMAT
 from export.writer import ExportError, export_stage, write_manifest
