@@ -16,20 +16,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.core import stage_inputs
 from runtime.core.facts import (
     CLIP_LENGTH,
     DEFAULT_THRESHOLD,
     DEPTH_INPUT_SIZE,
-    FRAME_VECTOR_LAYOUT,
-    FRAME_VECTOR_LENGTH,
     H2O_INTRINSICS,
-    H2O_OBJECTS,
-    POSE_INPUT_SIZE,
 )
-from runtime.core.frame_vector import frame_vector, sample_indices
+from runtime.core.frame_vector import frame_vector, sample_indices, synthetic_clips
 from runtime.core.intrinsics import Intrinsics
-from runtime.core.resize import preprocess_depth
-from runtime.models import depth_input
 from runtime.sources import SourceError, open_source
 
 DEFAULT_FRAMES = 16
@@ -118,10 +113,9 @@ def camera(intrinsics_path: str | Path | None, frame_size: tuple[int, int]) -> I
 
 # --- per-stage feeds -----------------------------------------------------------------------------------
 def depth_feeds(frames: Sequence[np.ndarray], facts: dict | None = None) -> list[Feeds]:
-    """depth.onnx `image` as `runtime.models.DepthModel` makes it: the file's size and resize rule from its
-    facts (any backend), or DPT-Hybrid's 384x384 PIL bilinear squash when they give no size."""
-    size, rule = depth_input(facts)
-    return [{"image": preprocess_depth(f, size, resample=rule)[None]} for f in frames]
+    """depth.onnx `image` as the runtime makes it (`runtime.core.stage_inputs`): the file's size and resize
+    rule from its facts (any backend), or DPT-Hybrid's 384x384 PIL bilinear squash when they give no size."""
+    return [stage_inputs.depth_inputs(f, facts) for f in frames]
 
 
 def fallback_depth(frame: np.ndarray) -> np.ndarray:
@@ -135,29 +129,20 @@ def fallback_depth(frame: np.ndarray) -> np.ndarray:
     return small.astype(np.float32)[None, None] / np.float32(255.0)
 
 
-def pose_image(frame: np.ndarray) -> np.ndarray:
-    """pose.onnx `image`: the frame squashed to 512x512 with cv2.INTER_LINEAR, RGB / 255, (1,3,512,512)."""
-    resized = cv2.resize(frame, (POSE_INPUT_SIZE, POSE_INPUT_SIZE), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(resized.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
-
-
 def pose_feeds(frames: Sequence[np.ndarray], depth_maps: Sequence[np.ndarray], cam: Intrinsics,
-               threshold: float = DEFAULT_THRESHOLD) -> list[Feeds]:
-    """pose.onnx inputs as `runtime.models.PoseModel` makes them; depth maps shaped (1,1,h,w) or (1,h,w)."""
+               threshold: float = DEFAULT_THRESHOLD, facts: dict | None = None) -> list[Feeds]:
+    """pose.onnx inputs as the runtime makes them; depth maps shaped (1,1,h,w) or (1,h,w)."""
     if len(frames) != len(depth_maps):
         raise ValueError(f"{len(frames)} frames but {len(depth_maps)} depth maps")
-    feeds = []
-    for frame, depth in zip(frames, depth_maps):
-        h, w = frame.shape[:2]
-        d = np.asarray(depth, np.float32)
-        feeds.append({
-            "image": pose_image(frame),
-            "depth": d.reshape(1, 1, *d.shape[-2:]),
-            "K": cam.matrix().astype(np.float32).reshape(1, 3, 3),
-            "image_size": np.array([[w, h]], np.float32),
-            "threshold": np.array([threshold], np.float32),
-        })
-    return feeds
+    K = cam.matrix()
+    return [stage_inputs.pose_inputs(f, d, K, threshold, facts) for f, d in zip(frames, depth_maps)]
+
+
+def frame_feeds(frames: Sequence[np.ndarray], cam: Intrinsics, threshold: float = DEFAULT_THRESHOLD,
+                facts: dict | None = None) -> list[Feeds]:
+    """frame.onnx inputs (the fused graph makes its own depth) as the runtime makes them."""
+    K = cam.matrix()
+    return [stage_inputs.frame_inputs(f, K, threshold, facts) for f in frames]
 
 
 def clip_indices(num_frames: int, num_clips: int) -> list[np.ndarray]:
@@ -175,31 +160,16 @@ def action_feeds(pose_outputs: Sequence[dict[str, np.ndarray]], frame_size: tupl
 
 
 def synthetic_action_feeds(num_clips: int, seed: int = SYNTHETIC_SEED) -> list[Feeds]:
-    """Seeded clips in the value ranges real frame vectors have, for when no pose outputs are at hand:
-    joints drift smoothly over the clip (u/W, v/H in [0,1], z 0.2..0.6 m), one object box and label."""
-    rng = np.random.default_rng(seed)
-    feeds = []
-    hands = slice(0, FRAME_VECTOR_LAYOUT["right_hand"][1])
-    for _ in range(num_clips):
-        start, end = rng.uniform(0.2, 0.8, (2, 42, 3))
-        t = np.linspace(0, 1, CLIP_LENGTH)[:, None, None]
-        joints = start + t * (end - start)
-        joints[..., 2] = 0.2 + 0.4 * joints[..., 2]
-        clip = np.zeros((CLIP_LENGTH, FRAME_VECTOR_LENGTH), np.float32)
-        clip[:, hands] = joints.reshape(CLIP_LENGTH, -1)
-        x0, y0 = rng.uniform(0.1, 0.6, 2)
-        s, e = FRAME_VECTOR_LAYOUT["object_box"]
-        clip[:, s:e] = [x0, y0, x0 + 0.2, y0, x0, y0 + 0.2, x0 + 0.2, y0 + 0.2]
-        clip[:, FRAME_VECTOR_LAYOUT["object_label"][0]] = rng.integers(1, len(H2O_OBJECTS))
-        feeds.append({"frames": clip[None]})
-    return feeds
+    """Seeded clips in the value ranges real frame vectors have (`runtime.core.frame_vector.synthetic_clips`),
+    for when no pose outputs are at hand."""
+    return [stage_inputs.action_inputs(clip) for clip in synthetic_clips(num_clips, seed)]
 
 
-def detector_feeds(frames: Sequence[np.ndarray]) -> list[Feeds]:
-    """detector.onnx `images`: the runtime's letterbox to 640x640, RGB / 255."""
-    from runtime.core.detection import preprocess
-
-    return [{"images": preprocess([f])[0]} for f in frames]
+def detector_feeds(frames: Sequence[np.ndarray], facts: dict | None = None,
+                   graph_inputs: tuple[str, ...] = ("images",)) -> list[Feeds]:
+    """detector.onnx inputs as the runtime makes them: the letterbox to 640x640, RGB / 255 (and the NMS
+    graph's thresholds when `graph_inputs` names them)."""
+    return [stage_inputs.detector_inputs(f, facts, graph_inputs)[0] for f in frames]
 
 
 # --- running graphs ------------------------------------------------------------------------------------

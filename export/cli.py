@@ -3,21 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from pathlib import Path
 
-from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_BACKENDS, DPT_HYBRID
-
-# stage name -> "module:function"; the function takes the parsed args and returns a list of ExportStage.
-STAGE_BUILDERS: dict[str, str] = {
-    "depth": "export.depth:build",
-    "pose": "export.pose:build",
-    "action": "export.action:build",
-    "detector": "export.detector:build",
-    "frame": "export.frame:build",  # optional fused depth + pose graph
-}
-ALL_STAGES = ("depth", "pose", "action", "detector")
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DPT_HYBRID
+from runtime.stages import ALL_STAGES, DEPTH_BACKENDS, STAGES, resolve
 
 
 def parser() -> argparse.ArgumentParser:
@@ -26,7 +16,7 @@ def parser() -> argparse.ArgumentParser:
         description="Export SHARP stages to ONNX with metadata, a manifest and a parity check. "
         "Without weights a stage is exported UNTRAINED (deterministic initialisation) and marked so.",
     )
-    p.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGE_BUILDERS)}")
+    p.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGES)}")
     p.add_argument("--all", action="store_true", help="export every stage")
     p.add_argument("--out", type=Path, default=Path("models"), help="output folder (default: models)")
     p.add_argument("--pose-weights", type=Path, help="authors' EffHandEgoNet3D checkpoint_best.pth")
@@ -35,7 +25,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--action-weights", type=Path, help="authors' Hand3DActionTransformer checkpoint_best.pth")
     p.add_argument("--depth-weights", type=Path,
                    help="DPT-Hybrid: HF folder, weights file, or MiDaS .pt; Depth Anything V2: HF folder or file")
-    p.add_argument("--depth-backend", choices=DEPTH_BACKENDS, default=DEFAULT_DEPTH_BACKEND,
+    p.add_argument("--depth-backend", choices=list(DEPTH_BACKENDS), default=DEFAULT_DEPTH_BACKEND,
                    help=f"depth network (default {DEFAULT_DEPTH_BACKEND}, the paper's)")
     p.add_argument("--depth-size", type=int,
                    help="square depth input size: a multiple of 14 for depth-anything-v2-small (default 518); "
@@ -87,10 +77,10 @@ def selected_stages(args: argparse.Namespace) -> list[str]:
         raise SystemExit(f"sharp-export: error: {e} (e.g. --stages pose,action)") from None
     if args.frame and "frame" not in names:
         names.append("frame")
-    unknown = [s for s in names if s not in STAGE_BUILDERS]
+    unknown = [s for s in names if s not in STAGES]
     if unknown:
         raise SystemExit(f"sharp-export: error: unknown stage(s) {', '.join(unknown)}; "
-                         f"choose from {', '.join(STAGE_BUILDERS)}")
+                         f"choose from {', '.join(STAGES)}")
     return names
 
 
@@ -98,9 +88,9 @@ def final_names(args: argparse.Namespace, names: list[str]) -> list[str]:
     """The file names this export writes into --out (each stage's graph, variants, the manifest)."""
     from runtime.core.contract import MANIFEST_NAME
 
-    files = [f"{n}.onnx" for n in names]
+    files = [STAGES[n].file_name for n in names]
     if "detector" in names and args.detector_nms:
-        files.append("detector_nms.onnx")
+        files += STAGES["detector"].extra_files
     return [*files, MANIFEST_NAME]
 
 
@@ -199,12 +189,10 @@ def main(argv: list[str] | None = None) -> int:
             weights_from_cache(args, names)
             plan = variant_plan(args, names)
             if plan is not None:  # upstream fp32 graphs feed downstream calibration: depth, pose, then action
-                names.sort(key=list(STAGE_BUILDERS).index)
+                names.sort(key=list(STAGES).index)
             staging.open()
             for name in names:
-                module, func = STAGE_BUILDERS[name].split(":")
-                build = getattr(importlib.import_module(module), func)
-                for stage in build(args):
+                for stage in resolve(STAGES[name].torch.export)(args):
                     if args.no_simplify:
                         stage.simplify = False
                     results.append(export_stage(stage, staging.dir, variant=plan))

@@ -4,7 +4,8 @@ The exported copy has its weight standardisation folded into plain conv weights,
 ordinary Convs (no training-mode BatchNormalization on constant weights, which some runtimes and
 converters refuse). The parity oracle is the unfolded reference, so the check covers the folding too.
 
-`--depth-backend depth-anything-v2-small` builds the other backend instead (`export.depth_anything`).
+`--depth-backend` picks the network from `runtime.stages.DEPTH_BACKENDS` (`export.depth_anything` for
+Depth Anything V2 Small).
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ import torch
 
 from export.stage import ExportStage, float64_twin
 from runtime.core.contract import DEPTH
-from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_ANYTHING_V2_SMALL, DEPTH_INPUT_SIZE, depth_facts
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_INPUT_SIZE, depth_facts
+from runtime.stages import DEPTH_BACKENDS, resolve
 from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid, fold_weight_standardisation
 
 SAMPLE_SEED = 0
@@ -62,12 +64,13 @@ def depth_backend(args: argparse.Namespace) -> tuple[str, int]:
 
 
 def build(args: argparse.Namespace) -> list[ExportStage]:
-    """One ExportStage for depth.onnx; untrained (seeded init) when args.depth_weights is None."""
+    """depth.onnx of the --depth-backend (`runtime.stages.DEPTH_BACKENDS`) at its --depth-size."""
     backend, size = depth_backend(args)
-    if backend == DEPTH_ANYTHING_V2_SMALL:
-        from export import depth_anything
+    return resolve(DEPTH_BACKENDS[backend].torch.export)(args, size)
 
-        return depth_anything.build(args, size)
+
+def build_dpt_hybrid(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> list[ExportStage]:
+    """One ExportStage for DPT-Hybrid's depth.onnx; untrained (seeded init) when args.depth_weights is None."""
     weights = getattr(args, "depth_weights", None)
     model, tag = build_dpt_hybrid(weights)
     reference = DepthStage(model).eval()

@@ -9,7 +9,6 @@ export extra; the rest runs on a torch-free edge install).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import platform
@@ -23,44 +22,23 @@ import onnxruntime as ort
 from runtime.core import contract as C
 from runtime.core.atomic import atomic_write_bytes, atomic_write_text
 from runtime.core.cpu import available_cpus, cpu_info, isa_summary
-from runtime.core.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
 from runtime.core.validate import ValidationError, stage_list
 from runtime.gemm_peak import SIZES, measure_gemm_peak
 from runtime.models import depth_backend
 from runtime.session import RuntimeModelError, StageSession, open_stage, read_manifest
+from runtime.stages import STAGES
+from runtime.stages import stage as registry_stage
 
-STAGE_ORDER = ("depth", "pose", "detector", "action", "frame")
 # Bounds on what one benchmark may ask of the machine: a depth batch of 256 is already ~0.5 GB of input.
 MAX_BATCH = 256
 MAX_RUNS = 100_000
 MAX_MIN_SECONDS = 3600.0
-SYMBOLIC_SIZES = {"depth_h": 384, "depth_w": 384}
 
 
 def sample_feeds(stage: StageSession, batch: int = 1, seed: int = 0) -> dict[str, np.ndarray]:
-    """Valid inputs of each graph input's contract shape (images in [0,1], H2O camera, plausible vectors)."""
-    rng = np.random.default_rng(seed)
-    feeds: dict[str, np.ndarray] = {}
-    i = H2O_INTRINSICS
-    for inp in stage.session.get_inputs():
-        shape = [batch if (d is None or d == "batch") else (SYMBOLIC_SIZES.get(d, 1) if isinstance(d, str) else d)
-                 for d in inp.shape]
-        if inp.name == "K":
-            k = np.array([[i["fx"], 0, i["cx"]], [0, i["fy"], i["cy"]], [0, 0, 1]], np.float32)
-            feeds[inp.name] = np.repeat(k[None], batch, 0)
-        elif inp.name == "image_size":
-            feeds[inp.name] = np.tile(np.array([[i["width"], i["height"]]], np.float32), (batch, 1))
-        elif inp.name == "threshold":
-            feeds[inp.name] = np.array([DEFAULT_THRESHOLD], np.float32)
-        elif inp.name == "frames":
-            f = rng.random(shape, dtype=np.float32)
-            f[..., 134] = rng.integers(1, 9, size=shape[0])[:, None]
-            feeds[inp.name] = f
-        elif inp.name in ("conf_threshold", "iou_threshold"):
-            feeds[inp.name] = np.array([0.25 if inp.name.startswith("conf") else 0.45], np.float32)
-        else:
-            feeds[inp.name] = rng.random(shape, dtype=np.float32) * (50.0 if inp.name == "depth" else 1.0)
-    return feeds
+    """The stage's registry feed (`runtime.bench_feeds`): what sharp-run feeds it, from a synthetic frame."""
+    entry = registry_stage(stage.stage)
+    return entry.bench_feed(stage.facts, [i.name for i in stage.session.get_inputs()], batch, seed)
 
 
 def _read_hwm_kb() -> int | None:
@@ -125,17 +103,39 @@ def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, thre
 
 def compare_torch(stage: str, facts: dict, feeds: dict[str, np.ndarray], threads: int, warmup: int, runs: int,
                   min_seconds: float) -> dict:
-    """Time the torch reference of this stage on the same inputs (needs the export extra)."""
-    ref = importlib.import_module("sharp_ref.bench_torch")
-    fn = ref.reference_call(stage, facts, feeds, threads)
-    return summarise(time_calls(fn, warmup, runs, min_seconds), next(iter(feeds.values())).shape[0])
+    """Time the torch reference of this stage on the same inputs, in its own process (`sharp_ref.bench_torch`,
+    the export extra): torch never enters this one, and its memory never counts in onnxruntime's peaks."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="sharp-bench-") as tmp:
+        np.savez(Path(tmp) / "feeds.npz", **feeds)
+        (Path(tmp) / "facts.json").write_text(json.dumps(facts), encoding="utf-8")
+        cmd = [sys.executable, "-m", "sharp_ref.bench_torch", stage, str(Path(tmp) / "feeds.npz"),
+               str(Path(tmp) / "facts.json"), "--threads", str(threads), "--warmup", str(warmup), "--runs", str(runs),
+               "--min-seconds", str(min_seconds)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        if "ModuleNotFoundError" in last:
+            raise TorchMissing(last.split("'")[1] if "'" in last else "torch")
+        raise RuntimeModelError(f"--compare-torch: the torch reference of {stage} failed: {last}")
+    times = json.loads(proc.stdout.strip().splitlines()[-1])["times_ms"]
+    return summarise(times, next(iter(feeds.values())).shape[0])
+
+
+class TorchMissing(ModuleNotFoundError):
+    """--compare-torch without the export extra installed."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(f"No module named {name!r}", name=name)
 
 
 def run_bench(args: argparse.Namespace) -> dict:
     models_dir = Path(args.models)
     threads = args.threads or available_cpus()
     manifest = read_manifest(models_dir)
-    have = [s for s in STAGE_ORDER if manifest.entry_for_stage(s)]
+    have = [s for s in STAGES if manifest.entry_for_stage(s)]
     stages = stage_list(args.stages) or have
     missing = [s for s in stages if s not in have]
     if missing:
@@ -144,7 +144,8 @@ def run_bench(args: argparse.Namespace) -> dict:
     rows, torch_jobs = [], []
     side = None
     if args.providers:  # every stage under each engine/precision, interleaved (runtime.bench_engines)
-        engines = importlib.import_module("runtime.bench_engines")
+        from runtime import bench_engines as engines
+
         side = engines.measure(args, models_dir, manifest, stages, threads, peak)
         rows = engines.baseline_rows(side)
     options = engine_options(args)
@@ -186,7 +187,8 @@ def run_bench(args: argparse.Namespace) -> dict:
 def detector_postprocess(args: argparse.Namespace, rows: list[dict]) -> dict:
     """Time the runtime's detector NMS + box mapping on synthetic predictions with --nms-candidates
     candidates, and put it beside this run's per-frame network time when the stages were measured."""
-    pp = importlib.import_module("runtime.bench_postprocess")
+    from runtime import bench_postprocess as pp
+
     out = pp.measure(args.nms_candidates, args.warmup, max(args.runs, 20), args.min_seconds)
     for layout, row in out["layouts"].items():
         print(f"detector post-processing ({layout}, {row['above_threshold']} candidates, {row['kept']} kept): "
@@ -211,7 +213,8 @@ def engine_options(args: argparse.Namespace):
 
 def end_to_end(args: argparse.Namespace, threads: int, rows: list[dict]) -> dict:
     """Run sharp-run's pipeline on a video and compare its time per frame with the sum of its stages."""
-    e2e = importlib.import_module("runtime.bench_pipeline")
+    from runtime import bench_pipeline as e2e
+
     return e2e.measure(args, threads, rows)
 
 
@@ -231,7 +234,9 @@ def plot(report: dict, path: Path) -> None:
     import cv2
 
     if "engines" in report:
-        return importlib.import_module("runtime.bench_engines").plot(report, path)
+        from runtime import bench_engines
+
+        return bench_engines.plot(report, path)
     rows = report["stages"]
     w, h, left, top, bar = 900, 110 + 60 * len(rows), 140, 60, 22
     img = np.full((h, w, 3), 255, np.uint8)

@@ -11,40 +11,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.facts import DEPTH_INPUT_SIZE, DEPTH_RESAMPLE, DPT_HYBRID, LEGACY_RESAMPLE, RESAMPLE_RULES
-from runtime.core.resize import preprocess_depth
+from runtime.core import stage_inputs as inputs
+from runtime.core.facts import DPT_HYBRID
+from runtime.core.stage_inputs import resample_rule
 from runtime.session import RuntimeModelError, StageSession
-
-
-def resample_rule(facts: dict, where: str = "model") -> str:
-    """The resize a file says its net was fed, from its facts' machine-readable "resample" key (1.1):
-    Pillow's antialiased BILINEAR or BICUBIC, or cv2.INTER_LINEAR. A file without the key (1.0) is read
-    by its exact "resize" text: the authors' PIL depth rule, else cv2.INTER_LINEAR (their pose input)."""
-    rule = facts.get("resample")
-    if rule is None:
-        return LEGACY_RESAMPLE.get(str(facts.get("resize", "")), "cv2_linear")
-    if rule not in RESAMPLE_RULES:
-        raise RuntimeModelError(f"{where}: resample rule {rule!r} is not one of {', '.join(RESAMPLE_RULES)}; "
-                                "update sharp-edge")
-    return rule
-
-
-def depth_input(facts: dict | None) -> tuple[tuple[int, int], str]:
-    """(w, h) and resize rule of a depth graph's input from its facts; DPT-Hybrid's own when they give no size."""
-    if not facts or "input_size" not in facts:
-        return (DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE), DEPTH_RESAMPLE
-    h, w = (int(v) for v in facts["input_size"])
-    return (w, h), resample_rule(facts)
 
 
 def depth_backend(facts: dict) -> str:
     """The depth network a depth file holds (1.1 "backend" fact); every 1.0 depth file is DPT-Hybrid."""
     return str(facts.get("backend", DPT_HYBRID))
-
-
-def to_unit_chw(frame_rgb: np.ndarray, size_wh: tuple[int, int], resample: str) -> np.ndarray:
-    """(H,W,3) uint8 RGB -> (1,3,h,w) float32 in [0,1], squashed to the metadata's size (no aspect kept)."""
-    return preprocess_depth(frame_rgb, size_wh, resample=resample)[None]
 
 
 def _size_fact(stage: StageSession, facts: dict, input_name: str, key: str = "input_size") -> tuple[int, int]:
@@ -105,20 +80,13 @@ class DepthModel:
         self.backend = depth_backend(stage.facts)
 
     def __call__(self, frame_rgb: np.ndarray) -> np.ndarray:
-        depth = self.stage.run({"image": to_unit_chw(frame_rgb, self.size, self.resample)})["depth"]
+        depth = self.stage.run(inputs.depth_inputs(frame_rgb, self.stage.facts))["depth"]
         return depth[:, None]
 
 
 def no_depth() -> np.ndarray:
     """A map whose maximum is 0: the pose graph then keeps every pixel (the authors' t = 0, no masking)."""
     return np.zeros((1, 1, 8, 8), np.float32)
-
-
-def camera_inputs(K: np.ndarray, frame_size: tuple[int, int]) -> dict[str, np.ndarray]:
-    return {
-        "K": np.asarray(K, np.float32).reshape(1, 3, 3),
-        "image_size": np.array([[frame_size[0], frame_size[1]]], np.float32),
-    }
 
 
 class PoseModel:
@@ -132,13 +100,7 @@ class PoseModel:
         self.resample = resample_rule(stage.facts, stage.path.name)
 
     def __call__(self, frame_rgb: np.ndarray, depth: np.ndarray, K: np.ndarray) -> Hands:
-        h, w = frame_rgb.shape[:2]
-        feeds = {
-            "image": to_unit_chw(frame_rgb, self.size, self.resample),
-            "depth": np.asarray(depth, np.float32),
-            **camera_inputs(K, (w, h)),
-            "threshold": np.array([self.threshold], np.float32),
-        }
+        feeds = inputs.pose_inputs(frame_rgb, depth, K, self.threshold, self.stage.facts)
         return hands_from_outputs(self.stage.run(feeds))
 
 
@@ -157,13 +119,7 @@ class FusedFrameModel:
         self.depth_backend = depth_backend(depth_facts)
 
     def __call__(self, frame_rgb: np.ndarray, K: np.ndarray) -> Hands:
-        h, w = frame_rgb.shape[:2]
-        feeds = {
-            "image_depth": to_unit_chw(frame_rgb, self.depth_size, self.depth_resample),
-            "image": to_unit_chw(frame_rgb, self.size, self.resample),
-            **camera_inputs(K, (w, h)),
-            "threshold": np.array([self.threshold], np.float32),
-        }
+        feeds = inputs.frame_inputs(frame_rgb, K, self.threshold, self.stage.facts)
         return hands_from_outputs(self.stage.run(feeds))
 
 
@@ -187,7 +143,6 @@ class DetectorModel:
 
     def __init__(self, stage: StageSession, rule: str = "best") -> None:
         from runtime.core import detection
-        from runtime.core.nms import float32_threshold
 
         if rule not in OBJECT_RULES:
             raise RuntimeModelError(f"unknown object rule {rule!r}; choose from {', '.join(OBJECT_RULES)}")
@@ -209,15 +164,12 @@ class DetectorModel:
         self.names = ["background", *class_names]
         self.choose = detection.choose_manipulated_object if rule == "best" else detection.authors_choice
         # detector_nms.onnx takes the thresholds as inputs and does NMS itself: its `detections` are final
-        inputs = {i.name for i in stage.session.get_inputs()}
+        self.input_names = tuple(i.name for i in stage.session.get_inputs())
         self.graph_nms = "detections" in {o.name for o in stage.session.get_outputs()}
-        feeds = (("conf_threshold", np.float32(self.conf)), ("iou_threshold", float32_threshold(self.iou)))
-        self.extra_feeds = {name: np.array([value], np.float32) for name, value in feeds if name in inputs}
 
     def __call__(self, frame_rgb: np.ndarray) -> DetectedObject | None:
         d = self.detection
-        image, box = d.letterbox(frame_rgb, self.size, self.pad_value)
-        feeds = {"images": d.to_input(image), **self.extra_feeds}
+        feeds, box = inputs.detector_inputs(frame_rgb, self.stage.facts, self.input_names)
         if self.graph_nms:
             (detections,) = d.graph_detections(self.stage.run(feeds, ["detections"])["detections"], [box])
         else:
@@ -255,7 +207,7 @@ class ActionModel:
         clip = np.asarray(clip, np.float32)
         if clip.shape != (self.clip_length, self.vector_length):
             raise ValueError(f"a clip is ({self.clip_length}, {self.vector_length}), got {clip.shape}")
-        logits = self.stage.run({"frames": clip[None]})["logits"][0]
+        logits = self.stage.run(inputs.action_inputs(clip))["logits"][0]
         p = softmax(logits.astype(np.float64))
         order = np.argsort(-p, kind="stable")[:5]
         top5 = [(int(i), self.action_names[i], float(p[i])) for i in order]

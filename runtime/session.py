@@ -17,13 +17,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from runtime.core import contract as C
+from runtime.core.contract import RuntimeModelError
 
 if TYPE_CHECKING:
     from runtime.engines.base import EngineOptions, EngineSession
-
-
-class RuntimeModelError(Exception):
-    """A model folder, file, provider or thread setting the runtime cannot use; the message says which and why."""
 
 
 

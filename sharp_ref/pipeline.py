@@ -16,20 +16,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.core import detection
+from runtime.core import detection, stage_inputs
+from runtime.core.contract import POSE
 from runtime.core.facts import (
     CLIP_LENGTH,
     DEFAULT_THRESHOLD,
     DETECTOR_CONF_THRESHOLD,
-    DETECTOR_INPUT_SIZE,
     DETECTOR_IOU_THRESHOLD,
     H2O_ACTIONS,
-    LETTERBOX_PAD_VALUE,
-    POSE_INPUT_SIZE,
 )
 from runtime.core.frame_vector import frame_vector, sample_indices
-from runtime.core.resize import preprocess_depth
-from runtime.models import depth_input
 from sharp_ref import yolov7_nms
 
 
@@ -55,12 +51,6 @@ class ReferenceAction:
     probability: float
 
 
-def pose_image(frame_rgb: np.ndarray, size: int = POSE_INPUT_SIZE) -> torch.Tensor:
-    """(H,W,3) uint8 -> (1,3,size,size) RGB in [0,1]: the authors' 512x512 squash (albumentations Resize,
-    i.e. cv2.INTER_LINEAR; the depth input uses PIL's antialiased bilinear instead)."""
-    return torch.from_numpy(preprocess_depth(frame_rgb, (size, size), resample="cv2_linear"))[None]
-
-
 class TorchDetector:
     """The torch YOLOv7 (decoded pre-NMS output) between the shared letterbox, the reference NMS
     (`sharp_ref.yolov7_nms`) and the shared box-mapping and choice helpers:
@@ -74,8 +64,8 @@ class TorchDetector:
 
     @torch.no_grad()
     def __call__(self, frame_rgb: np.ndarray) -> tuple[np.ndarray, int, float] | None:
-        image, box = detection.letterbox(frame_rgb, DETECTOR_INPUT_SIZE, LETTERBOX_PAD_VALUE)
-        predictions = self.model(torch.from_numpy(detection.to_input(image)))
+        feeds, box = stage_inputs.detector_inputs(frame_rgb)
+        predictions = self.model(torch.from_numpy(feeds["images"]))
         (found,) = yolov7_nms.non_max_suppression(predictions, self.conf, self.iou)
         found = detection.to_frame(found.numpy(), box)
         obj = self.choose(found)
@@ -92,7 +82,7 @@ class ReferencePipeline:
                  detector: Callable[[np.ndarray], tuple[np.ndarray, int, float] | None] | None = None,
                  threshold: float = DEFAULT_THRESHOLD, depth_facts: dict | None = None) -> None:
         self.pose = pose.eval()
-        self.depth_size, self.depth_resample = depth_input(depth_facts)
+        self.depth_facts = depth_facts
         self.action_stage = action.eval()
         self.depth = depth.eval() if depth is not None else None
         self.detector = detector
@@ -100,16 +90,13 @@ class ReferencePipeline:
 
     @torch.no_grad()
     def frame(self, frame_rgb: np.ndarray, K: np.ndarray) -> ReferenceFrame:
-        h, w = frame_rgb.shape[:2]
         if self.depth is not None:
-            image = preprocess_depth(frame_rgb, self.depth_size, resample=self.depth_resample)
-            depth = self.depth(torch.from_numpy(image)[None])[:, None]
+            image = stage_inputs.depth_inputs(frame_rgb, self.depth_facts)["image"]
+            depth = self.depth(torch.from_numpy(image))[:, None]
         else:
             depth = torch.zeros(1, 1, 8, 8)  # max 0: the mask keeps everything
-        _, handedness, z, uv, xyz = self.pose(
-            pose_image(frame_rgb), depth, torch.as_tensor(K, dtype=torch.float32).reshape(1, 3, 3),
-            torch.tensor([[float(w), float(h)]]), torch.tensor([self.threshold], dtype=torch.float32),
-        )
+        feeds = stage_inputs.pose_inputs(frame_rgb, depth.numpy(), K, self.threshold)
+        _, handedness, z, uv, xyz = self.pose(*(torch.from_numpy(feeds[k]) for k in POSE.input_names))
         prob = torch.softmax(handedness[0].double(), dim=-1)
         out = ReferenceFrame(
             presence=prob[:, 1].float().numpy(), present=(prob.argmax(dim=-1) == 1).numpy(),

@@ -2,7 +2,7 @@
 
 On x86-64 without VNNI, onnxruntime's u8 x s8 kernels add two adjacent products of the reduction axis
 into a signed 16-bit lane with saturation (VPMADDUBSW), then widen. This module takes a variant written
-by export.variants.to_int8, runs it once to capture the integer activations that reach each Conv,
+by export.precision.to_int8, runs it once to capture the integer activations that reach each Conv,
 MatMul and Gemm (the QuantizeLinear outputs), pairs them with the layer's integer weights, and counts the
 pairs whose exact sum lies outside [-32768, 32767]: the sums such a CPU would clip. It needs no such
 CPU: the count is arithmetic on the real operands, the same on every machine.

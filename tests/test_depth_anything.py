@@ -32,7 +32,8 @@ RANGE_FRACTION = 1e-3  # issue 11: the ONNX map within 1e-3 of the map's range o
 from export.writer import run_onnx
 from runtime.core import contract as C
 from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID, IMAGENET_MEAN, IMAGENET_STD, depth_facts
-from runtime.models import depth_backend, resample_rule
+from runtime.core.stage_inputs import resample_rule
+from runtime.models import depth_backend
 from runtime.session import RuntimeModelError
 from sharp_ref.checkpoints import CheckpointError
 from sharp_ref.depth_anything_loading import read_depth_anything_checkpoint, validate_depth_anything_config
@@ -576,7 +577,7 @@ def test_sharp_run_end_to_end_with_the_depth_anything_file(da_models, made_up, t
 
 def test_sharp_bench_times_the_depth_anything_file_beside_its_torch_reference(da_models, tmp_path):
     from runtime.bench import main as bench_main
-    from sharp_ref.bench_torch import reference_module
+    from sharp_ref.bench_torch import depth_graph
 
     report = tmp_path / "report.json"
     assert bench_main(["--models", str(da_models), "--stages", "depth", "--runs", "1", "--warmup", "0",
@@ -586,7 +587,7 @@ def test_sharp_bench_times_the_depth_anything_file_beside_its_torch_reference(da
     assert 2.0 < row["gflops_per_item"] < 6.0  # ~19.1 GFLOPs at 252 scaled by (126/252)^2, plus the head
     assert row["torch"]["median_ms"] > 0
     _, _, facts = file_facts(da_models / "depth.onnx")
-    assert isinstance(reference_module("depth", facts), DepthAnythingStage)
+    assert isinstance(depth_graph(facts), DepthAnythingStage)
 
 
 def test_int8_calibration_feeds_follow_the_depth_file(da_export):

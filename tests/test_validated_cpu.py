@@ -145,7 +145,7 @@ def test_real_layers_clip_with_8bit_weights_and_never_in_the_default_format():
     import argparse
 
     from export import calibration_data as Q
-    from export import variants as V
+    from export import precision as PR
     from export.action import build
     from export.int8_format import weights_outside_range
     from export.writer import trace
@@ -154,8 +154,8 @@ def test_real_layers_clip_with_8bit_weights_and_never_in_the_default_format():
     (stage,) = build(argparse.Namespace())
     model = trace(stage)
     clips = Q.synthetic_action_feeds(8)
-    full, _ = V.to_int8(model, clips[:6], FORMATS["u8s8"])
-    default, _ = V.to_int8(model, clips[:6], DEFAULT_FORMAT)
+    full, _ = PR.to_int8(model, clips[:6], FORMATS["u8s8"])
+    default, _ = PR.to_int8(model, clips[:6], DEFAULT_FORMAT)
     assert weights_outside_range(default, DEFAULT_FORMAT) == []
     assert weights_outside_range(full, DEFAULT_FORMAT)  # 8-bit weights do leave [-64, 64]
     clipped = saturation_report(full, clips[6])

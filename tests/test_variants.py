@@ -14,6 +14,7 @@ same on a CPU with VNNI/AMX as on one without; kernel checks ask that integer ke
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import json
 
@@ -25,10 +26,13 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from export import calibration_data as Q
+from export import graph_surgery as GS
+from export import precision as PR
 from export import variants as V
 from export.int8_format import DEFAULT_FORMAT
 from export.writer import ExportError, export_stage, write_manifest
 from runtime.core import contract as C
+from runtime.core import drift as D
 from runtime.core.contract import META_PRECISION
 from runtime.core.cpu import cpu_info
 from runtime.core.facts import CLIP_LENGTH, DEFAULT_THRESHOLD, FRAME_VECTOR_LENGTH, H2O_INTRINSICS
@@ -114,10 +118,10 @@ def test_stage_feeds_follow_the_contracts():
 def test_mask_iou_known_answer():
     a = np.array([[[1.0, 2.0], [3.0, 4.0]]])  # max 4, t 0.5: keeps 2, 3, 4
     b = np.array([[[0.0, 0.0], [3.0, 4.0]]])  # keeps 3, 4
-    assert V.mask_iou(V.keep_mask(a, 0.5), V.keep_mask(b, 0.5))[0] == pytest.approx(2 / 3)
+    assert D.mask_iou(D.keep_mask(a, 0.5), D.keep_mask(b, 0.5))[0] == pytest.approx(2 / 3)
     zero = np.zeros((1, 2, 2))  # max 0 keeps everything (the graph's rule)
-    assert V.keep_mask(zero).all()
-    m = V.depth_metrics([{"depth": a}], [{"depth": b}], threshold=0.5)
+    assert D.keep_mask(zero).all()
+    m = D.depth_metrics([{"depth": a}], [{"depth": b}], threshold=0.5)
     assert m["mask_iou_min"] == pytest.approx(2 / 3) and m["depth_max_rel_diff"] == pytest.approx(0.5)
 
 
@@ -127,10 +131,10 @@ def test_pose_and_action_metrics_known_answers():
     got = {k: v.copy() for k, v in ref.items()}
     got["uv"][0, 7] = [3.0, 4.0]
     got["xyz"][0, 40] = [2.0, 3.0, 6.0]
-    m = V.pose_metrics([ref], [got])
+    m = D.pose_metrics([ref], [got])
     assert m["uv_max_px"] == pytest.approx(5.0) and m["xyz_max_mm"] == pytest.approx(7.0)
     assert m["uv_mean_px"] == pytest.approx(5.0 / 42)
-    a = V.action_metrics([{"logits": np.array([[0.0, 1.0, 0.5], [2.0, 0.0, 0.0]])}],
+    a = D.action_metrics([{"logits": np.array([[0.0, 1.0, 0.5], [2.0, 0.0, 0.0]])}],
                          [{"logits": np.array([[0.0, 1.05, 0.5], [0.0, 2.5, 0.0]])}])
     assert a["logits_max_abs"] == pytest.approx(2.5) and a["argmax_agreement"] == pytest.approx(0.5)
 
@@ -143,7 +147,7 @@ def test_detector_metrics_known_answer():
     got[0, 0, 0] += 3.0
     got[0, 1, 1] += 50.0  # a box that is no detection does not count
     got[0, 0, 5] = 0.75  # score 0.675
-    m = V.detector_metrics([{"predictions": ref}], [{"predictions": got}])
+    m = D.detector_metrics([{"predictions": ref}], [{"predictions": got}])
     assert m["box_max_px"] == pytest.approx(3.0) and m["score_max_abs"] == pytest.approx(0.045)
 
 
@@ -180,11 +184,11 @@ def _chain_model() -> onnx.ModelProto:
 
 
 def test_boundary_nodes_are_pre_and_post_processing():
-    assert V.boundary_nodes(_chain_model()) == {"pre", "post", "sum"}
+    assert GS.boundary_nodes(_chain_model()) == {"pre", "post", "sum"}
 
 
 def test_fp16_keeps_io_and_boundary_fp32():
-    half = V.to_fp16(_chain_model())
+    half = PR.to_fp16(_chain_model())
     assert half.graph.input[0].type.tensor_type.elem_type == TensorProto.FLOAT
     assert half.graph.output[0].type.tensor_type.elem_type == TensorProto.FLOAT
     assert numpy_helper.to_array([i for i in half.graph.initializer if i.name == "w"][0]).dtype == np.float16
@@ -210,13 +214,13 @@ def test_stride_deconv_rewrite_is_the_same_arithmetic():
     for kernel in (2, 4):  # 2x2 / 4x4 kernels at their own stride: non-overlapping
         model = _deconv_model(kernel, kernel)
         ref = Q.run_all(model.SerializeToString(), [x])[0]["y"]
-        assert V.deconvs_as_pixel_shuffle(model) == 1
+        assert GS.deconvs_as_pixel_shuffle(model) == 1
         assert [n.op_type for n in model.graph.node] == ["Conv", "DepthToSpace"]
         got = Q.run_all(model.SerializeToString(), [x])[0]["y"]
         assert got.shape == ref.shape == (1, 5, 4 * kernel, 6 * kernel)
         np.testing.assert_allclose(got, ref, atol=1e-5, rtol=1e-5)
     overlapping = _deconv_model(3, 2)
-    assert V.deconvs_as_pixel_shuffle(overlapping) == 0 and overlapping.graph.node[0].op_type == "ConvTranspose"
+    assert GS.deconvs_as_pixel_shuffle(overlapping) == 0 and overlapping.graph.node[0].op_type == "ConvTranspose"
 
 
 # --- a deliberately broken variant --------------------------------------------------------------------
@@ -278,10 +282,10 @@ def test_variant_folder_has_manifest_precision_drift_and_metadata(tiny_variant_d
     for stage, e in files.items():
         assert e["file"] == f"{stage}.onnx" and e["precision"] == precision
         drift = e["drift"]
-        assert set(drift["bounds"]) == {b.metric for b in V.BOUNDS[stage]}
+        assert set(drift["bounds"]) == {b.metric for b in D.BOUNDS[stage]}
         assert set(drift["bounds"]) <= set(drift["metrics"]) and drift["samples"] >= 2
         assert drift["accepted"] and drift["within_bounds"] == all(
-            b.holds(drift["metrics"][b.metric]) for b in V.BOUNDS[stage])
+            b.holds(drift["metrics"][b.metric]) for b in D.BOUNDS[stage])
         m = meta(out / e["file"])
         assert m[META_PRECISION] == precision and set(C.REQUIRED_META) <= set(m)
         # contract 1.1: the CPU the drift was measured on, and the int8 format, in metadata and manifest alike
@@ -468,7 +472,10 @@ def test_cli_action_int8_then_rejection_and_force(tmp_path, monkeypatch, capsys)
     assert entry["int8_format"]["name"] == DEFAULT_FORMAT.name and entry["int8_format"]["saturation_free"]
     assert meta(out / "action.onnx")[META_PRECISION] == "int8"
     # a bound no variant can meet: rejected, nothing new written, one clear message
-    monkeypatch.setitem(V.BOUNDS, "action", (V.Bound("logits_max_abs", 0.0, "max"),))
+    from runtime.stages import STAGES
+
+    monkeypatch.setitem(STAGES, "action", dataclasses.replace(STAGES["action"],
+                                                               drift_bounds=(D.Bound("logits_max_abs", 0.0, "max"),)))
     (out / "action.onnx").unlink()
     capsys.readouterr()
     assert run_cli(*common) == 1

@@ -18,6 +18,10 @@ CONTRACT_VERSION = "1.1"
 # - variants: metadata `sharp.validated_cpu` and `sharp.int8_format` (below), the same fields in the manifest.
 # - depth: the input/output size, backend and resize rule are the file's own facts (see DEPTH below).
 
+class RuntimeModelError(Exception):
+    """A model folder, file, provider or thread setting the runtime cannot use; the message says which and why."""
+
+
 Dim = int | str  # an int is fixed, a string is a symbolic (dynamic) dimension
 
 
@@ -36,6 +40,14 @@ class StageContract:
     outputs: tuple[TensorSpec, ...]
     doc: str = ""
     optional_outputs: tuple[TensorSpec, ...] = field(default_factory=tuple)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.inputs)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.outputs)
 
     def as_dict(self) -> dict:
         def spec(t: TensorSpec) -> dict:
@@ -160,3 +172,12 @@ def major(version: str) -> int:
 
 def encode(value: object) -> str:
     return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+
+
+def facts_from_metadata(meta: dict[str, str]) -> dict:
+    """A graph's `sharp.facts` from its metadata map ({} when absent or not JSON: the caller's defaults apply)."""
+    try:
+        facts = json.loads(meta.get(META_FACTS, "{}"))
+    except ValueError:
+        return {}
+    return facts if isinstance(facts, dict) else {}

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, JOINTS_PER_HAND
+from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LAYOUT, FRAME_VECTOR_LENGTH, H2O_OBJECTS, JOINTS_PER_HAND
 
 _L = FRAME_VECTOR_LAYOUT
 
@@ -76,3 +76,23 @@ def sample_indices(length: int, n: int = CLIP_LENGTH, mode: str = "uniform",
         rng = rng or np.random.default_rng()
         return np.sort(rng.choice(length, n, replace=False)).astype(np.int64)
     raise ValueError(f"unknown sampling mode {mode!r} (uniform or random)")
+
+
+def synthetic_clips(num_clips: int, seed: int = 0) -> np.ndarray:
+    """(num_clips, CLIP_LENGTH, FRAME_VECTOR_LENGTH) seeded clips in the value ranges real frame vectors
+    have, for calibrating or timing the action stage without pose outputs: joints drift smoothly over the
+    clip (u/W, v/H in [0,1], z 0.2..0.6 m), one object box and one object label per clip."""
+    rng = np.random.default_rng(seed)
+    clips = np.zeros((num_clips, CLIP_LENGTH, FRAME_VECTOR_LENGTH), np.float32)
+    hands = slice(0, FRAME_VECTOR_LAYOUT["right_hand"][1])
+    box = slice(*FRAME_VECTOR_LAYOUT["object_box"])
+    for clip in clips:
+        start, end = rng.uniform(0.2, 0.8, (2, 2 * JOINTS_PER_HAND, 3))
+        t = np.linspace(0, 1, CLIP_LENGTH)[:, None, None]
+        joints = start + t * (end - start)
+        joints[..., 2] = 0.2 + 0.4 * joints[..., 2]
+        clip[:, hands] = joints.reshape(CLIP_LENGTH, -1)
+        x0, y0 = rng.uniform(0.1, 0.6, 2)
+        clip[:, box] = [x0, y0, x0 + 0.2, y0, x0, y0 + 0.2, x0 + 0.2, y0 + 0.2]
+        clip[:, FRAME_VECTOR_LAYOUT["object_label"][0]] = rng.integers(1, len(H2O_OBJECTS))
+    return clips

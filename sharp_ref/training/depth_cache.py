@@ -29,22 +29,16 @@ PrepareFn = Callable[[np.ndarray], np.ndarray]  # (H,W,3) uint8 RGB frame -> (3,
 
 def onnx_depth(path: Path) -> tuple[DepthFn, PrepareFn]:
     """The file's depth function and its frame preparation (size and resize rule from its sharp.facts)."""
-    import json
-
-    from runtime.core.contract import META_FACTS
-    from runtime.models import depth_input
+    from runtime.core import stage_inputs
+    from runtime.core.contract import facts_from_metadata
     from sharp_ref.training.evaluate import onnx_session
 
     session = onnx_session(path)
     if [i.name for i in session.get_inputs()] != ["image"] or "depth" not in [o.name for o in session.get_outputs()]:
         raise h2o.H2OError(f"{path}: not a depth stage (expected input 'image' and output 'depth')")
-    try:
-        facts = json.loads(session.get_modelmeta().custom_metadata_map.get(META_FACTS, "{}"))
-    except ValueError:
-        facts = {}
-    size, rule = depth_input(facts)
+    facts = facts_from_metadata(session.get_modelmeta().custom_metadata_map)
     return (lambda batch: session.run(["depth"], {"image": batch})[0],
-            lambda frame: preprocess_depth(frame, size, resample=rule))
+            lambda frame: stage_inputs.depth_inputs(frame, facts)["image"][0])
 
 
 def torch_depth(weights: Path | None) -> DepthFn:

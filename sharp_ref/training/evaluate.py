@@ -15,9 +15,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from runtime.core import stage_inputs
+from runtime.core.contract import facts_from_metadata
 from runtime.core.facts import CLIP_LENGTH, JOINTS_PER_HAND, POSE_INPUT_SIZE
 from runtime.core.frame_vector import sample_indices
 from runtime.core.metrics import HandErrorAccumulator, handedness_present, top1_accuracy
@@ -127,6 +128,7 @@ def evaluate_pose_onnx(root: Path, frames: list[h2o.PoseFrame], onnx_path: Path,
     if names != expected:
         raise TrainingError(f"{onnx_path}: inputs {sorted(names)} are not the pose stage's {sorted(expected)}")
     size = static_size(session, "image", 2, POSE_INPUT_SIZE)
+    facts = {**facts_from_metadata(session.get_modelmeta().custom_metadata_map), "input_size": [size, size]}
     t = np.array([threshold / 255.0 if mask else 0.0], np.float32)
     paper, annotated, correct, n = HandErrorAccumulator(), HandErrorAccumulator(), 0, 0
     bar = progress(len(frames), show_progress)
@@ -136,7 +138,7 @@ def evaluate_pose_onnx(root: Path, frames: list[h2o.PoseFrame], onnx_path: Path,
         for frame in chunk:
             rgb = h2o.read_rgb(root / frame.rgb)
             h, w = rgb.shape[:2]
-            images.append(cv2.resize(rgb, (size, size), interpolation=cv2.INTER_LINEAR).transpose(2, 0, 1) / 255.0)
+            images.append(stage_inputs.pose_image(rgb, facts)[0])
             if mask:
                 depths.append(h2o.read_depth_cache(root / frame.sibling(h2o.DEPTH_CACHE_DIR, ".png"))[None] / 255.0)
             else:
