@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DPT_HYBRID
-from runtime.stages import ALL_STAGES, DEPTH_BACKENDS, STAGES, resolve
+from runtime.stages import ALL_STAGES, DEPTH_BACKENDS, STAGES, WEIGHTS_FLAGS, resolve
 
 
 def parser() -> argparse.ArgumentParser:
@@ -100,9 +100,7 @@ def check_paths(args: argparse.Namespace, names: list[str]) -> None:
 
     if args.quantize or args.precision != "fp32":
         int_in_range(args.calib_frames, "--calib-frames", 2, 10_000)
-    weights = {"--pose-weights": args.pose_weights, "--backbone-weights": args.backbone_weights,
-               "--action-weights": args.action_weights, "--depth-weights": args.depth_weights,
-               "--detector-weights": args.detector_weights}
+    weights = {f"--{dest.replace('_', '-')}": getattr(args, dest) for dest in WEIGHTS_FLAGS}
     for flag, path in weights.items():  # a typo fails now, not after the stages before it were exported
         if path is None:
             continue

@@ -64,6 +64,8 @@ class Stage:
     in_all: bool = True  # written by `sharp-export --all` (the fused frame graph is opt-in: --frame)
     canary_samples: int = 1  # held-out inputs kept as a variant's on-device canary (runtime.verify)
     extra_files: tuple[str, ...] = ()  # optional second graphs of the stage (detector_nms.onnx)
+    weights_flags: tuple[str, ...] = ()  # sharp-export options (argparse dests) that carry its checkpoints
+    weights_of: tuple[str, ...] = ()  # for a composite graph: the stages whose weights it is built from
 
     @property
     def file_name(self) -> str:
@@ -93,27 +95,30 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
     _stage("depth", "relative inverse depth (DPT-Hybrid, or another backend of DEPTH_BACKENDS)", DepthModel,
            stage_inputs.depth_inputs, torch=TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
                                             read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
-                                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build")),
+                                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build"),
+           weights_flags=("depth_weights",)),
     _stage("pose", "EffHandEgoNet3D with SHARP masking, soft-argmax and pinhole lifting", PoseModel,
            stage_inputs.pose_inputs, torch=TorchParts(build="sharp_ref.effhandegonet3d:build_effhandegonet3d",
                                            read_checkpoint="sharp_ref.checkpoints:read_state_dict",
-                                           graph="sharp_ref.bench_torch:pose_graph", export="export.pose:build")),
+                                           graph="sharp_ref.bench_torch:pose_graph", export="export.pose:build"),
+           weights_flags=("pose_weights", "backbone_weights")),
     _stage("action", "Hand3DActionTransformer over a clip of frame vectors", ActionModel, stage_inputs.action_inputs,
            torch=TorchParts(build="sharp_ref.action_transformer:build_action_transformer",
                             read_checkpoint="sharp_ref.checkpoints:read_state_dict",
                             graph="sharp_ref.bench_torch:action_graph", export="export.action:build"),
+           weights_flags=("action_weights",),
            canary_samples=4),  # a few clips: the action verdict includes argmax agreement
     _stage("detector", "YOLOv7 decoded predictions (optionally NMS in the graph: detector_nms.onnx)",
            DetectorModel, stage_inputs.detector_inputs,
            torch=TorchParts(build="sharp_ref.yolov7:build_yolov7",
                             read_checkpoint="sharp_ref.yolov7_loading:read_detector_checkpoint",
                             graph="sharp_ref.bench_torch:detector_graph", export="export.detector:build"),
-           extra_files=("detector_nms.onnx",)),
+           extra_files=("detector_nms.onnx",), weights_flags=("detector_weights",)),
     _stage("frame", "depth + mask + pose fused in one graph (sharp-export --frame)", FusedFrameModel,
            stage_inputs.frame_inputs, torch=TorchParts(build="sharp_ref.effhandegonet3d:build_effhandegonet3d",
                                             read_checkpoint="sharp_ref.checkpoints:read_state_dict",
                                             graph="sharp_ref.bench_torch:frame_graph", export="export.frame:build"),
-           in_all=False),
+           in_all=False, weights_of=("depth", "pose")),
 )}
 
 DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
@@ -130,6 +135,13 @@ DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
 )}
 
 ALL_STAGES: tuple[str, ...] = tuple(name for name, s in STAGES.items() if s.in_all)
+WEIGHTS_FLAGS: dict[str, str] = {flag: name for name, s in STAGES.items() for flag in s.weights_flags}  # -> stage
+
+
+def weights_needed(name: str) -> tuple[str, ...]:
+    """The stages whose weights exporting `name` takes (itself, or what a composite graph is built from)."""
+    entry = stage(name)
+    return entry.weights_of or ((name,) if entry.weights_flags else ())
 
 
 def stage(name: str) -> Stage:

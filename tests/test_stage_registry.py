@@ -18,7 +18,17 @@ from runtime.core import contract as C
 from runtime.core import drift as D
 from runtime.core import facts as F
 from runtime.core import parity as P
-from runtime.stages import ALL_STAGES, DEPTH_BACKENDS, STAGES, DepthBackend, Stage, resolve, stage
+from runtime.stages import (
+    ALL_STAGES,
+    DEPTH_BACKENDS,
+    STAGES,
+    WEIGHTS_FLAGS,
+    DepthBackend,
+    Stage,
+    resolve,
+    stage,
+    weights_needed,
+)
 
 SYMBOLS = {"batch": 1, "anchors": 7, "5+nc": 13, "depth_h": 96, "depth_w": 128}
 
@@ -137,6 +147,9 @@ def test_sharp_export_takes_its_stages_and_backends_from_the_registry():
     p = parser()
     assert selected_stages(p.parse_args(["--all"])) == list(ALL_STAGES)
     assert selected_stages(p.parse_args(["--all", "--frame"])) == [*ALL_STAGES, "frame"]
+    dests = {a.dest for a in p._actions}
+    assert set(WEIGHTS_FLAGS) <= dests and set(WEIGHTS_FLAGS.values()) == {"depth", "pose", "action", "detector"}
+    assert weights_needed("frame") == ("depth", "pose") and weights_needed("pose") == ("pose",)
     backend = next(a for a in p._actions if a.dest == "depth_backend")
     assert list(backend.choices) == list(DEPTH_BACKENDS)
     with pytest.raises(SystemExit, match="unknown stage.*choose from depth, pose, action, detector, frame"):

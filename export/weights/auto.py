@@ -13,11 +13,7 @@ from collections.abc import Callable
 
 from export.weights.sources import Source, stage_sources
 from export.weights.store import Cache, mirror_from_env
-
-# sharp-export stage -> the weights stages it needs (frame.onnx is depth + pose)
-NEEDS = {"depth": ("depth",), "pose": ("pose",), "action": ("action",), "detector": ("detector",),
-         "frame": ("depth", "pose")}
-FLAGS = ("depth_weights", "pose_weights", "backbone_weights", "detector_weights", "action_weights")
+from runtime.stages import WEIGHTS_FLAGS, weights_needed
 
 
 def _norm(name: str) -> str:
@@ -42,9 +38,9 @@ def fill_from_cache(args: argparse.Namespace, stages: list[str], download: bool 
                     log: Callable[[str], None] = print, cache: Cache | None = None) -> None:
     """Set args.<stage>_weights (and detector_variant) from the cache for the stages being exported."""
     cache = cache or Cache(log=log)
-    needed = list(dict.fromkeys(s for name in stages for s in NEEDS.get(name, ())))
+    needed = list(dict.fromkeys(s for name in stages for s in weights_needed(name)))
     for stage in needed:
-        given = [f for f in FLAGS if getattr(args, f, None) is not None and _stage_of(f) == stage]
+        given = [f for f, of in WEIGHTS_FLAGS.items() if getattr(args, f, None) is not None and of == stage]
         if given:
             log(f"{stage}: --{given[0].replace('_', '-')} given, kept: {getattr(args, given[0])}")
             continue
@@ -70,10 +66,6 @@ def fill_from_cache(args: argparse.Namespace, stages: list[str], download: bool 
         if other:
             log(f"depth: {', '.join(s.name for s in other)} is cached but --depth-backend is dpt-hybrid, so depth "
                 f"uses DPT-Hybrid (--depth-backend {other[0].variant} takes it)")
-
-
-def _stage_of(flag: str) -> str:
-    return "pose" if flag == "backbone_weights" else flag.split("_")[0]
 
 
 def _untrained_line(stage: str, sources: list[Source], cache: Cache) -> str:

@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 from urllib.parse import quote, urlsplit
 
 from export.weights import WeightsError
+from runtime.stages import STAGES as REGISTRY
 
-STAGES = ("depth", "pose", "detector", "action")
+STAGES = tuple(name for name, s in REGISTRY.items() if s.weights_flags)  # the stages that take checkpoints
 
 
 @dataclass(frozen=True)
