@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from runtime.bench import time_calls
 from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID
 from sharp_ref import stages as S
 
@@ -71,18 +71,6 @@ def reference_call(stage: str, facts: dict, feeds: dict[str, np.ndarray], thread
     return call
 
 
-def time_ms(fn: Callable[[], object], warmup: int, runs: int, min_seconds: float) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times: list[float] = []
-    start = time.perf_counter()
-    while len(times) < runs or (time.perf_counter() - start) < min_seconds:
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1000.0)
-    return times
-
-
 def main(argv: list[str] | None = None) -> int:
     """`python -m sharp_ref.bench_torch STAGE FEEDS.npz FACTS.json --threads N ...`: prints the call times
     in ms as one JSON line (what `runtime.bench.compare_torch` reads back)."""
@@ -100,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     with open(args.facts, encoding="utf-8") as f:
         facts = json.load(f)
     fn = reference_call(args.stage, facts, feeds, args.threads)
-    print(json.dumps({"times_ms": time_ms(fn, args.warmup, args.runs, args.min_seconds)}))
+    print(json.dumps({"times_ms": time_calls(fn, args.warmup, args.runs, args.min_seconds)}))
     return 0
 
 
