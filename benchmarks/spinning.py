@@ -25,13 +25,15 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from runtime.camera import Camera
 from runtime.core.cpu import available_cpus, cpu_info
 from runtime.core.facts import H2O_INTRINSICS
 from runtime.core.intrinsics import Intrinsics
 from runtime.engines import onnxruntime_engine as E
 from runtime.outputs import OutputSet
-from runtime.pipeline import Camera, Pipeline, RunConfig, load_models
+from runtime.pipeline import Pipeline, RunConfig
 from runtime.sources import open_source
+from runtime.stage_models import load_models
 
 # The first is onnxruntime's own default (spinning on, denormals kept): the reference of the ratios.
 CONFIGS = [{"allow_spinning": s, "denormals_as_zero": d} for s, d in itertools.product((True, False), (False, True))]
@@ -42,7 +44,7 @@ def one_run(models_dir: Path, video: Path, threads: int, config: dict) -> dict:
     models = load_models(models_dir, "cpu", threads, verify="never")
     tmp = Path(tempfile.mkdtemp(prefix="sharp-spin-"))
     try:
-        cfg = RunConfig(models_dir=models_dir, out_dir=tmp, threads=threads)
+        cfg = RunConfig(models_dir=models_dir, threads=threads)
         outputs = OutputSet(tmp)
         summary = Pipeline(models, Camera(Intrinsics(**H2O_INTRINSICS)), cfg).run(open_source(str(video)), outputs)
         outputs.discard()

@@ -1,7 +1,8 @@
 """`sharp-calib`: make a validated cam.json from H2O's intrinsics file or from chessboard images/video.
 
 Every user mistake ends as one line `sharp-calib: error: ...` on stderr and a non-zero exit
-(2 for a wrong command line, 1 for unusable input), and nothing is written under the output name.
+(2 for a wrong command line, 1 for unusable input, 130 when interrupted; `runtime.cli_errors`), and
+nothing is written under the output name.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import sys
 from pathlib import Path
 
 from calib.chessboard import DIST_MODELS, CalibrationError, calibrate, parse_pattern
+from runtime.cli_errors import EXIT_USAGE
 from runtime.core.intrinsics import Intrinsics, IntrinsicsError
 
 PROG = "sharp-calib"
@@ -131,19 +133,15 @@ def main(argv: list[str] | None = None) -> int:
         args = parser().parse_args(argv)
     except _UsageError as err:
         print(f"{PROG}: error: {err} (see {PROG} --help)", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except SystemExit as done:  # --help
         return int(done.code or 0)
-    from runtime.core.validate import ValidationError, describe_os_error
+    from runtime.cli_errors import exit_status
+    from runtime.core.validate import ValidationError
+    from runtime.interrupt import RaiseOnSignal
 
-    try:
-        return _run(args)
-    except (IntrinsicsError, CalibrationError, ValidationError) as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 1
-    except OSError as err:
-        print(f"{PROG}: error: {describe_os_error(err)}", file=sys.stderr)
-        return 1
+    expected = (IntrinsicsError, CalibrationError, ValidationError)
+    return exit_status(PROG, lambda _: _run(args), RaiseOnSignal(), expected)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,13 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from runtime.camera import Camera
 from runtime.core.facts import H2O_INTRINSICS
 from runtime.core.intrinsics import Intrinsics
 from runtime.outputs import OutputSet
-from runtime.pipeline import Camera, Pipeline, RunConfig, load_models
+from runtime.pipeline import Pipeline, RunConfig
 from runtime.sources import open_source
+from runtime.stage_models import load_models
 
 NETWORK_STAGES = ("depth", "pose", "frame", "detector", "action")
 
@@ -31,8 +33,8 @@ def measure(args: argparse.Namespace, threads: int, rows: list[dict], provider: 
     models = load_models(args.models, provider, threads, verify=verify, engine_options=engine_options)
     tmp = Path(tempfile.mkdtemp(prefix="sharp-bench-"))
     try:
-        cfg = RunConfig(models_dir=Path(args.models), out_dir=tmp, provider=provider, threads=threads,
-                        every=args.every, engine_options=engine_options)
+        cfg = RunConfig(models_dir=Path(args.models), provider=provider, threads=threads, every=args.every,
+                        engine_options=engine_options)
         outputs = OutputSet(tmp)
         summary = Pipeline(models, Camera(cam), cfg).run(open_source(str(args.video)), outputs)
         outputs.discard()

@@ -1,7 +1,8 @@
 """`sharp-check MODELS`: run every model file's canary on this machine and provider, print the verdicts.
 
 Exit 0 when every file meets its recorded bounds, 1 when any fails or cannot be checked (a file without a
-canary, a changed canary, a provider that cannot run). The same check runs inside `sharp-run --verify`.
+canary, a changed canary, a provider that cannot run), 130 when interrupted (`runtime.cli_errors`). The
+same check runs inside `sharp-run --verify`.
 """
 
 from __future__ import annotations
@@ -65,22 +66,27 @@ def check_folder(models_dir: Path, provider: str = "cpu", threads: int | None = 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    from runtime.core.atomic import atomic_write_bytes
-    from runtime.core.validate import ValidationError, check_output_file, thread_count
-    from runtime.engines import EngineOptions, check_choice
+    from runtime.cli_errors import exit_status
+    from runtime.core.validate import ValidationError
+    from runtime.interrupt import StopOnSignal
     from runtime.session import RuntimeModelError
+
+    return exit_status("sharp-check", lambda _: check(args), StopOnSignal(), (RuntimeModelError, ValidationError))
+
+
+def check(args: argparse.Namespace) -> int:
+    """Check the folder, print the table and the verdict line, write --json; 1 when any file fails."""
+    from runtime.core.atomic import atomic_write_bytes
+    from runtime.core.validate import check_output_file, thread_count
+    from runtime.engines import EngineOptions, check_choice
     from runtime.verify import format_table
 
-    try:
-        options = EngineOptions(precision_hint=args.precision_hint, cache_dir=args.cache_dir)
-        check_choice(args.provider, options)
-        args.threads = thread_count(args.threads, args.oversubscribe)
-        if args.json is not None:
-            check_output_file(args.json, list(args.models.iterdir()) if args.models.is_dir() else [], "--json")
-        checks = check_folder(args.models, args.provider, args.threads, options)
-    except (RuntimeModelError, ValidationError) as e:
-        print(f"sharp-check: error: {e}", file=sys.stderr)
-        return 1
+    options = EngineOptions(precision_hint=args.precision_hint, cache_dir=args.cache_dir)
+    check_choice(args.provider, options)
+    args.threads = thread_count(args.threads, args.oversubscribe)
+    if args.json is not None:
+        check_output_file(args.json, list(args.models.iterdir()) if args.models.is_dir() else [], "--json")
+    checks = check_folder(args.models, args.provider, args.threads, options)
     if not checks:
         print(f"sharp-check: error: {args.models} lists no model files", file=sys.stderr)
         return 1

@@ -12,14 +12,8 @@ import os
 import sys
 from pathlib import Path
 
-from runtime.interrupt import Interrupted, StopOnSignal
-
-EXIT_ERROR = 1
-EXIT_INTERRUPTED = 130
-
-
-class UsageError(Exception):
-    """Options that contradict each other or are out of range."""
+from runtime.cli_errors import UsageError, error_line, exit_status
+from runtime.interrupt import StopOnSignal
 
 
 def parser() -> argparse.ArgumentParser:
@@ -122,7 +116,7 @@ def check_options(args: argparse.Namespace) -> None:
 
 def load_run_models(args: argparse.Namespace):
     """The checked (and, per --verify, verified) sessions these options need; sharp-batch workers reuse them."""
-    from runtime.pipeline import cache_note, load_models
+    from runtime.stage_models import cache_note, load_models
 
     models = load_models(args.models, args.provider, args.threads, fused=args.fused, no_depth=args.no_depth,
                          threshold=args.threshold, object_rule=args.object_rule, verify=args.verify,
@@ -144,10 +138,11 @@ def process(args: argparse.Namespace, models=None, on_progress=None,
     """
     import contextlib
 
+    from runtime.camera import Camera
     from runtime.core.intrinsics import Intrinsics
     from runtime.core.validate import check_output_folder
     from runtime.outputs import FINAL_NAMES, OutputSet, prepare_output_dir
-    from runtime.pipeline import Camera, Pipeline, RunConfig
+    from runtime.pipeline import Pipeline, RunConfig
     from runtime.sources import open_source
     from runtime.windows import SlidingWindows, parse_segments
 
@@ -168,10 +163,8 @@ def process(args: argparse.Namespace, models=None, on_progress=None,
     except BaseException:
         source.close()
         raise
-    config = RunConfig(models_dir=args.models, out_dir=outputs.out_dir, provider=args.provider, threads=args.threads,
-                       fused=args.fused, no_depth=args.no_depth, render=args.render, window=args.window,
-                       stride=args.stride, segments=segments, threshold=args.threshold,
-                       force_aspect=args.force_aspect, object_rule=args.object_rule,
+    config = RunConfig(models_dir=args.models, provider=args.provider, threads=args.threads, render=args.render,
+                       window=args.window, stride=args.stride, segments=segments, object_rule=args.object_rule,
                        every=args.every, action_only=args.action_only, engine_options=engine_options(args),
                        progress=sys.stderr.isatty() if args.progress is None else args.progress,
                        on_progress=on_progress)
@@ -232,33 +225,14 @@ def expected_errors() -> tuple[type[Exception], ...]:
 
 def describe_error(e: BaseException) -> str:
     """The line sharp-run prints for `e` after its name: 'error: ...', or 'internal error: ...' for a bug."""
-    from runtime.core.validate import describe_os_error
-
-    if isinstance(e, expected_errors()):
-        return f"error: {e}"
-    if isinstance(e, OSError):
-        return f"error: {describe_os_error(e)}"
-    return f"internal error: {type(e).__name__}: {e} (set SHARP_DEBUG=1 for a traceback)"
+    return error_line(e, expected_errors())
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     quiet_native_logs()
-    expected = expected_errors()
-    with StopOnSignal() as stop:
-        try:
-            return run(args, stop)
-        except (*expected, OSError) as e:
-            print(f"sharp-run: {describe_error(e)}", file=sys.stderr)
-            return EXIT_ERROR
-        except (Interrupted, KeyboardInterrupt):
-            print("sharp-run: interrupted; no output written under the final names", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        except Exception as e:
-            if os.environ.get("SHARP_DEBUG"):
-                raise
-            print(f"sharp-run: {describe_error(e)}", file=sys.stderr)
-            return EXIT_ERROR
+    return exit_status("sharp-run", lambda stop: run(args, stop), StopOnSignal(), expected_errors(),
+                       interrupted="interrupted; no output written under the final names")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,36 @@ class Interrupted(Exception):
     """SIGINT or SIGTERM arrived: the run stops, its outputs are discarded, the exit is non-zero."""
 
 
+def raise_interrupted(signum: int, _frame) -> None:
+    """A signal handler for code that runs no onnxruntime call: the signal becomes Interrupted at once."""
+    raise Interrupted(signal.Signals(signum).name)
+
+
+class RaiseOnSignal:
+    """Context manager: SIGINT/SIGTERM raise Interrupted (`raise_interrupted`); the handlers before it come
+    back on exit. Outside the main thread it changes nothing (an embedding application keeps its own)."""
+
+    signals = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self._old: dict = {}
+
+    def __enter__(self) -> "RaiseOnSignal":
+        old = {s: signal.getsignal(s) for s in self.signals}
+        try:
+            for s in old:
+                signal.signal(s, raise_interrupted)
+        except ValueError:  # not the main thread: keep the embedding application's handlers
+            old = {}
+        self._old = old
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+        self._old = {}
+
+
 class StopOnSignal:
     """Context manager: SIGINT/SIGTERM raise Interrupted and end in-flight onnxruntime calls."""
 

@@ -24,8 +24,8 @@ from runtime.batch import completion
 from runtime.batch.cli import main, plan
 from runtime.batch.inputs import BatchInput, InputError, assign_names, discover, resolve_cameras
 from runtime.batch.report import BatchProgress, build, csv_text
-from runtime.cli import UsageError
 from runtime.cli import main as sharp_run
+from runtime.cli_errors import UsageError
 from runtime.outputs import FINAL_NAMES
 from tests.model_fixtures import ROOT, SAMPLE_CAM, SAMPLE_VIDEO, tiny_models
 

@@ -536,8 +536,8 @@ def da_models(da_export, tmp_path_factory) -> Path:
 def test_sharp_run_end_to_end_with_the_depth_anything_file(da_models, made_up, tmp_path, capsys):
     from runtime.cli import main as run_main
     from runtime.core.resize import preprocess_depth
-    from runtime.pipeline import load_models
     from runtime.sources import open_source
+    from runtime.stage_models import load_models
 
     out = tmp_path / "out"
     rc = run_main([str(SAMPLE_VIDEO), "--intrinsics", str(SAMPLE_CAM), "--models", str(da_models), "--out", str(out),

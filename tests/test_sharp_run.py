@@ -243,9 +243,9 @@ def test_shared_h2o_lists_parse():
 
 def test_lens_distortion_is_removed_from_xyz():
     """A 3D point distorted into pixels by OpenCV comes back from (uv, z) through undistorted_xyz."""
+    from runtime.camera import undistorted_xyz
     from runtime.core.intrinsics import Intrinsics
     from runtime.models import Hands
-    from runtime.pipeline import undistorted_xyz
 
     cam = Intrinsics(fx=600.0, fy=610.0, cx=640.0, cy=360.0, width=1280, height=720,
                      dist=(-0.25, 0.08, 0.001, -0.0005, 0.0))
@@ -280,7 +280,7 @@ def test_threads_follow_cgroup_quota_and_affinity(tmp_path):
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
     assert available_cpus(v1) == 1
     code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
-            "from runtime.session import available_cpus; print(available_cpus())")
+            "from runtime.core.cpu import available_cpus; print(available_cpus())")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
 

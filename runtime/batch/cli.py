@@ -13,12 +13,12 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
-from runtime.cli import EXIT_ERROR, EXIT_INTERRUPTED, Interrupted, UsageError
+from runtime.cli_errors import EXIT_INTERRUPTED, UsageError
+from runtime.interrupt import Interrupted
 
 EXIT_FAILED = 1
 DEFAULT_THREADS_PER_JOB = 1  # see README "sharp-batch": jobs of one thread give the most frames per second
@@ -98,10 +98,6 @@ def prepare_out(out: Path) -> Path:
     except OSError as e:
         raise OutputError(f"output folder {out}: cannot create or write it ({e.strerror or e})") from None
     return out
-
-
-def _raise_interrupted(signum, _frame) -> None:
-    raise Interrupted(signal.Signals(signum).name)
 
 
 def _validate(args: argparse.Namespace) -> None:
@@ -253,36 +249,14 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from runtime.batch.inputs import InputError
-    from runtime.cli import describe_error, expected_errors, quiet_native_logs
+    from runtime.cli import expected_errors, quiet_native_logs
+    from runtime.cli_errors import exit_status
     from runtime.h2o import H2OSplitError
+    from runtime.interrupt import RaiseOnSignal
 
     quiet_native_logs()
-    expected = (*expected_errors(), InputError, H2OSplitError)
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for s in old:
-            signal.signal(s, _raise_interrupted)
-    except ValueError:  # not the main thread: keep the embedding application's handlers
-        old = {}
-    try:
-        return run(args)
-    except (InputError, H2OSplitError) as e:
-        print(f"sharp-batch: error: {e}", file=sys.stderr)
-        return EXIT_ERROR
-    except (*expected, OSError) as e:
-        print(f"sharp-batch: {describe_error(e)}", file=sys.stderr)
-        return EXIT_ERROR
-    except (Interrupted, KeyboardInterrupt):
-        print("sharp-batch: interrupted before any input ran", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception as e:
-        if os.environ.get("SHARP_DEBUG"):
-            raise
-        print(f"sharp-batch: {describe_error(e)}", file=sys.stderr)
-        return EXIT_ERROR
-    finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
+    return exit_status("sharp-batch", lambda _: run(args), RaiseOnSignal(),
+                       (*expected_errors(), InputError, H2OSplitError), interrupted="interrupted before any input ran")
 
 
 if __name__ == "__main__":

@@ -78,7 +78,8 @@ class InputRunner:
     """One worker's models (loaded once) and the loop body: run a job, return its status row."""
 
     def __init__(self, config: dict) -> None:
-        from runtime.cli import Interrupted, load_run_models
+        from runtime.cli import load_run_models
+        from runtime.interrupt import Interrupted
 
         self.config = config
         self.models = None
@@ -91,7 +92,8 @@ class InputRunner:
             self.load_error = f"models could not be loaded in this worker: {error_text(e)}"
 
     def run(self, job: dict, on_progress: Callable[[int], None] | None = None, stop=None) -> dict:
-        from runtime.cli import Interrupted, process
+        from runtime.cli import process
+        from runtime.interrupt import Interrupted
 
         row = base_row(job)
         if self.load_error is not None:

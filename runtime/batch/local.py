@@ -22,10 +22,12 @@ PROGRESS_INTERVAL_S = 0.5  # a worker reports frames at most this often
 STOP_GRACE_S = 30.0  # after SIGTERM, how long a worker may take to discard its outputs before SIGKILL
 
 
-def _raise_interrupted(signum, _frame) -> None:
-    from runtime.cli import Interrupted
+def _raise_interrupted(signum: int, frame) -> None:
+    """runtime.interrupt.raise_interrupted, imported only when a signal comes: the handler is installed
+    first thing in a worker, before the slow onnxruntime import, so an early SIGTERM is an interrupt too."""
+    from runtime.interrupt import raise_interrupted
 
-    raise Interrupted(signal.Signals(signum).name)
+    raise_interrupted(signum, frame)
 
 
 def worker_main(wid: int, config: dict, tasks, events, parent_pid: int) -> None:
@@ -33,12 +35,11 @@ def worker_main(wid: int, config: dict, tasks, events, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _raise_interrupted)
     from runtime.batch.job import InputRunner
-    from runtime.cli import Interrupted, quiet_native_logs
+    from runtime.cli import quiet_native_logs
+    from runtime.interrupt import Interrupted, StopOnSignal
 
     def orphaned() -> bool:
         return os.getppid() != parent_pid
-
-    from runtime.interrupt import StopOnSignal
 
     try:
         stop = StopOnSignal().__enter__()  # SIGTERM also ends an onnxruntime call in flight

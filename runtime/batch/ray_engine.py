@@ -57,7 +57,7 @@ def _pool_args(size: int) -> dict:
 def run(request: EngineRequest) -> dict:
     reason = missing_reason()
     if reason is not None:
-        from runtime.cli import UsageError
+        from runtime.cli_errors import UsageError
 
         raise UsageError(reason)
     with warnings.catch_warnings():  # Ray's own deprecation notices about its internal settings
@@ -69,8 +69,8 @@ def _run(request: EngineRequest) -> dict:
     import ray
     import ray.data
 
-    from runtime.cli import Interrupted
     from runtime.core.cpu import available_cpus
+    from runtime.interrupt import Interrupted
 
     if request.address:
         ray.init(address=request.address, log_to_driver=False, logging_level=logging.ERROR)
