@@ -28,11 +28,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--models", type=Path, default=Path("models"), help="folder written by sharp-export (default: models)")
     p.add_argument("--out", type=Path, default=Path("sharp_out"), help="output folder (default: sharp_out)")
     add_run_options(p)
+    add_progress_options(p, "the progress bar")
+    return p
+
+
+def add_progress_options(p: argparse.ArgumentParser, what: str) -> None:
+    """--progress / --no-progress, unset meaning: when stderr is a terminal (`show_progress`)."""
     progress = p.add_mutually_exclusive_group()
     progress.add_argument("--progress", dest="progress", action="store_true", default=None,
-                          help="show the progress bar (default: when stderr is a terminal)")
+                          help=f"show {what} (default: when stderr is a terminal)")
     progress.add_argument("--no-progress", dest="progress", action="store_false")
-    return p
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """--progress or --no-progress as given, else whether stderr is a terminal."""
+    return sys.stderr.isatty() if args.progress is None else args.progress
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -166,7 +176,7 @@ def process(args: argparse.Namespace, models=None, on_progress=None,
     config = RunConfig(models_dir=args.models, provider=args.provider, threads=args.threads, render=args.render,
                        window=args.window, stride=args.stride, segments=segments, object_rule=args.object_rule,
                        every=args.every, action_only=args.action_only, engine_options=engine_options(args),
-                       progress=sys.stderr.isatty() if args.progress is None else args.progress,
+                       progress=show_progress(args),
                        on_progress=on_progress)
     critical = (lambda: stop.critical(raise_after=False)) if stop is not None else contextlib.nullcontext
     try:

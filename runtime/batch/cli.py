@@ -26,7 +26,7 @@ DEFAULT_THREADS_PER_JOB = 1  # see README "sharp-batch": jobs of one thread give
 
 def parser() -> argparse.ArgumentParser:
     from runtime.batch.engines import ENGINES
-    from runtime.cli import add_run_options
+    from runtime.cli import add_progress_options, add_run_options
 
     p = argparse.ArgumentParser(
         prog="sharp-batch",
@@ -57,10 +57,7 @@ def parser() -> argparse.ArgumentParser:
     shared = p.add_argument_group("sharp-run options, applied to every input (--threads is per job, default "
                                   f"{DEFAULT_THREADS_PER_JOB})")
     add_run_options(shared)
-    progress = p.add_mutually_exclusive_group()
-    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
-                          help="show the progress line over inputs and frames (default: when stderr is a terminal)")
-    progress.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress_options(p, "the progress line over inputs and frames")
     return p
 
 
@@ -160,8 +157,9 @@ def _jobs(items: list, out_dir: Path, options: dict, model_shas: dict, redo: boo
 def _progress(args: argparse.Namespace, pending: list[dict]):
     from runtime.batch.inputs import frame_estimate
     from runtime.batch.report import BatchProgress
+    from runtime.cli import show_progress
 
-    show = (sys.stderr.isatty() if args.progress is None else args.progress) and bool(pending)
+    show = show_progress(args) and bool(pending)
     known = [e for e in (frame_estimate(Path(j["input"])) for j in pending) if e is not None] if show else []
     return BatchProgress(len(pending), sum(known) if known else None, enabled=show)
 
