@@ -150,10 +150,6 @@ class StopOnSignal:
 _active: StopOnSignal | None = None
 
 
-def active() -> StopOnSignal | None:
-    return _active
-
-
 def run_session(session: ort.InferenceSession, names: list[str] | None, feeds: dict) -> list:
     """`session.run(names, feeds)`, interruptible by SIGINT/SIGTERM when a StopOnSignal is active."""
     stop = _active

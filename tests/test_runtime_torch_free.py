@@ -56,8 +56,9 @@ def test_runtime_imports_and_runs_without_torch(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["rc"] == 0 and report["leaked"] == []
-    for needed in ("runtime.cli", "runtime.pipeline", "runtime.models", "runtime.session", "runtime.sources",
-                   "runtime.windows", "runtime.outputs", "runtime.progress", "runtime.render"):
+    for needed in ("runtime.cli", "runtime.cli_errors", "runtime.pipeline", "runtime.stage_models", "runtime.camera",
+                   "runtime.records", "runtime.run_summary", "runtime.latency", "runtime.models", "runtime.session",
+                   "runtime.sources", "runtime.windows", "runtime.outputs", "runtime.progress", "runtime.render"):
         assert needed in report["modules"]
     assert len((out / "frames.jsonl").read_text().splitlines()) == 32
     assert [json.loads(x)["end"] for x in (out / "actions.jsonl").read_text().splitlines()] == [15, 23, 31]
