@@ -13,12 +13,12 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
-from runtime.cli import EXIT_ERROR, EXIT_INTERRUPTED, Interrupted, UsageError
+from runtime.cli_errors import EXIT_INTERRUPTED, UsageError
+from runtime.interrupt import Interrupted
 
 EXIT_FAILED = 1
 DEFAULT_THREADS_PER_JOB = 1  # see README "sharp-batch": jobs of one thread give the most frames per second
@@ -26,7 +26,7 @@ DEFAULT_THREADS_PER_JOB = 1  # see README "sharp-batch": jobs of one thread give
 
 def parser() -> argparse.ArgumentParser:
     from runtime.batch.engines import ENGINES
-    from runtime.cli import add_run_options
+    from runtime.cli import add_progress_options, add_run_options
 
     p = argparse.ArgumentParser(
         prog="sharp-batch",
@@ -57,10 +57,7 @@ def parser() -> argparse.ArgumentParser:
     shared = p.add_argument_group("sharp-run options, applied to every input (--threads is per job, default "
                                   f"{DEFAULT_THREADS_PER_JOB})")
     add_run_options(shared)
-    progress = p.add_mutually_exclusive_group()
-    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
-                          help="show the progress line over inputs and frames (default: when stderr is a terminal)")
-    progress.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress_options(p, "the progress line over inputs and frames")
     return p
 
 
@@ -98,10 +95,6 @@ def prepare_out(out: Path) -> Path:
     except OSError as e:
         raise OutputError(f"output folder {out}: cannot create or write it ({e.strerror or e})") from None
     return out
-
-
-def _raise_interrupted(signum, _frame) -> None:
-    raise Interrupted(signal.Signals(signum).name)
 
 
 def _validate(args: argparse.Namespace) -> None:
@@ -164,8 +157,9 @@ def _jobs(items: list, out_dir: Path, options: dict, model_shas: dict, redo: boo
 def _progress(args: argparse.Namespace, pending: list[dict]):
     from runtime.batch.inputs import frame_estimate
     from runtime.batch.report import BatchProgress
+    from runtime.cli import show_progress
 
-    show = (sys.stderr.isatty() if args.progress is None else args.progress) and bool(pending)
+    show = show_progress(args) and bool(pending)
     known = [e for e in (frame_estimate(Path(j["input"])) for j in pending) if e is not None] if show else []
     return BatchProgress(len(pending), sum(known) if known else None, enabled=show)
 
@@ -253,36 +247,14 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from runtime.batch.inputs import InputError
-    from runtime.cli import describe_error, expected_errors, quiet_native_logs
+    from runtime.cli import expected_errors, quiet_native_logs
+    from runtime.cli_errors import exit_status
     from runtime.h2o import H2OSplitError
+    from runtime.interrupt import RaiseOnSignal
 
     quiet_native_logs()
-    expected = (*expected_errors(), InputError, H2OSplitError)
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for s in old:
-            signal.signal(s, _raise_interrupted)
-    except ValueError:  # not the main thread: keep the embedding application's handlers
-        old = {}
-    try:
-        return run(args)
-    except (InputError, H2OSplitError) as e:
-        print(f"sharp-batch: error: {e}", file=sys.stderr)
-        return EXIT_ERROR
-    except (*expected, OSError) as e:
-        print(f"sharp-batch: {describe_error(e)}", file=sys.stderr)
-        return EXIT_ERROR
-    except (Interrupted, KeyboardInterrupt):
-        print("sharp-batch: interrupted before any input ran", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception as e:
-        if os.environ.get("SHARP_DEBUG"):
-            raise
-        print(f"sharp-batch: {describe_error(e)}", file=sys.stderr)
-        return EXIT_ERROR
-    finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
+    return exit_status("sharp-batch", lambda _: run(args), RaiseOnSignal(),
+                       (*expected_errors(), InputError, H2OSplitError), interrupted="interrupted before any input ran")
 
 
 if __name__ == "__main__":
