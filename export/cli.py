@@ -162,63 +162,62 @@ def weights_from_cache(args: argparse.Namespace, names: list[str]) -> None:
     fill_from_cache(args, names, download=args.download)
 
 
-def main(argv: list[str] | None = None) -> int:
+def export(args: argparse.Namespace, names: list[str], stop) -> int:
     """Every stage is written into a private staging folder inside --out and moved in only when all of
     them (and the manifest) are done: a failure or an interrupt leaves --out exactly as it was."""
-    args = parser().parse_args(argv)
-    names = selected_stages(args)
-    check_depth_options(args, names)
-    from export.calibration_data import CalibrationDataError
-    from export.weights import WeightsError
-    from export.writer import ExportError, export_stage, write_manifest
+    from export.writer import export_stage, write_manifest
     from runtime.core.atomic import Staging
     from runtime.core.contract import MANIFEST_NAME
-    from runtime.core.intrinsics import IntrinsicsError
-    from runtime.core.validate import ValidationError, describe_os_error
-    from runtime.interrupt import Interrupted, StopOnSignal
-    from sharp_ref.checkpoints import CheckpointError
 
-    expected = (CheckpointError, ExportError, CalibrationDataError, IntrinsicsError, ValidationError, WeightsError)
     results = []
     staging = Staging(args.out)
-    with StopOnSignal() as stop:
-        try:
-            check_paths(args, names)
-            weights_from_cache(args, names)
-            plan = variant_plan(args, names)
-            if plan is not None:  # upstream fp32 graphs feed downstream calibration: depth, pose, then action
-                names.sort(key=list(STAGES).index)
-            staging.open()
-            for name in names:
-                for stage in resolve(STAGES[name].torch.export)(args):
-                    if args.no_simplify:
-                        stage.simplify = False
-                    results.append(export_stage(stage, staging.dir, variant=plan))
-            write_manifest(args.out, results, staging=staging.dir)
-            written = [*(r.path.name for r in results), *(r.verify["canary"] for r in results if r.verify),
-                       MANIFEST_NAME]
-            staging.adopt(written)
-            with stop.critical(raise_after=False):
-                staging.commit(written)
-        except BaseException as e:
-            with stop.critical(raise_after=False):
-                staging.discard()
-            if isinstance(e, expected):
-                print(f"sharp-export: error: {e}; nothing was written to {args.out}", file=sys.stderr)
-                return 1
-            if isinstance(e, OSError):
-                print(f"sharp-export: error: {describe_os_error(e)}; nothing was written to {args.out}",
-                      file=sys.stderr)
-                return 1
-            if isinstance(e, (Interrupted, KeyboardInterrupt)):
-                print(f"sharp-export: interrupted; nothing was written to {args.out}", file=sys.stderr)
-                return 130
-            raise
+    try:
+        check_paths(args, names)
+        weights_from_cache(args, names)
+        plan = variant_plan(args, names)
+        if plan is not None:  # upstream fp32 graphs feed downstream calibration: depth, pose, then action
+            names.sort(key=list(STAGES).index)
+        staging.open()
+        for name in names:
+            for stage in resolve(STAGES[name].torch.export)(args):
+                if args.no_simplify:
+                    stage.simplify = False
+                results.append(export_stage(stage, staging.dir, variant=plan))
+        write_manifest(args.out, results, staging=staging.dir)
+        written = [*(r.path.name for r in results), *(r.verify["canary"] for r in results if r.verify),
+                   MANIFEST_NAME]
+        staging.adopt(written)
+        with stop.critical(raise_after=False):
+            staging.commit(written)
+    except BaseException:
+        with stop.critical(raise_after=False):
+            staging.discard()
+        raise
     print(f"manifest: {Path(args.out) / MANIFEST_NAME}")
     if any(r.untrained for r in results):
         print("WARNING: UNTRAINED stage(s): " + ", ".join(r.stage for r in results if r.untrained)
               + " -- outputs are meaningless until real weights are given", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """One error line naming the problem (exit 1) or `interrupted` (exit 130), and --out left untouched."""
+    args = parser().parse_args(argv)
+    names = selected_stages(args)
+    check_depth_options(args, names)
+    from export.calibration_data import CalibrationDataError
+    from export.weights import WeightsError
+    from export.writer import ExportError
+    from runtime.cli_errors import exit_status
+    from runtime.core.intrinsics import IntrinsicsError
+    from runtime.core.validate import ValidationError
+    from runtime.interrupt import StopOnSignal
+    from sharp_ref.checkpoints import CheckpointError
+
+    expected = (CheckpointError, ExportError, CalibrationDataError, IntrinsicsError, ValidationError, WeightsError)
+    nothing = f"nothing was written to {args.out}"
+    return exit_status("sharp-export", lambda stop: export(args, names, stop), StopOnSignal(), expected,
+                       interrupted=f"interrupted; {nothing}", after_error=f"; {nothing}")
 
 
 if __name__ == "__main__":

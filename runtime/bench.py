@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from runtime.cli_errors import UsageError
 from runtime.core import contract as C
 from runtime.core.atomic import atomic_write_bytes, atomic_write_text
 from runtime.core.cpu import available_cpus, cpu_info, isa_summary
@@ -338,33 +339,32 @@ def check_engine_args(args: argparse.Namespace) -> None:
         check_choice(args.provider, engine_options(args))
 
 
+def bench(args: argparse.Namespace) -> int:
+    validate_args(args)
+    check_engine_args(args)
+    try:
+        report = run_bench(args)
+    except ModuleNotFoundError as e:
+        raise UsageError(f"{e.name} is not installed (--compare-torch needs the export extra)") from None
+    text = json.dumps(report, indent=2) + "\n"
+    if args.out:
+        atomic_write_text(args.out, text)
+    else:
+        print(text)
+    if args.plot:
+        plot(report, args.plot)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    from runtime.core.validate import describe_os_error
+    from runtime.cli_errors import UsageError, exit_status
+    from runtime.interrupt import StopOnSignal
     from runtime.sources import SourceError
 
     args = parser().parse_args(argv)
-    try:
-        validate_args(args)
-        check_engine_args(args)
-        report = run_bench(args)
-        text = json.dumps(report, indent=2) + "\n"
-        if args.out:
-            atomic_write_text(args.out, text)
-        else:
-            print(text)
-        if args.plot:
-            plot(report, args.plot)
-    except ModuleNotFoundError as e:
-        print(f"sharp-bench: error: {e.name} is not installed (--compare-torch needs the export extra)",
-              file=sys.stderr)
-        return 1
-    except (RuntimeModelError, ValueError, SourceError) as e:  # ValidationError and IntrinsicsError are ValueErrors
-        print(f"sharp-bench: error: {e}", file=sys.stderr)
-        return 1
-    except OSError as e:
-        print(f"sharp-bench: error: {describe_os_error(e)}", file=sys.stderr)
-        return 1
-    return 0
+    # ValidationError and IntrinsicsError are ValueErrors
+    return exit_status("sharp-bench", lambda _: bench(args), StopOnSignal(),
+                       (UsageError, RuntimeModelError, ValueError, SourceError))
 
 
 if __name__ == "__main__":
