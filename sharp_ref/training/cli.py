@@ -9,13 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from sharp_ref.h2o import DETECTOR_DIR, PRED_POSE_DIR
-
-EXIT_ERROR = 1
-EXIT_INTERRUPTED = 130
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -129,14 +125,12 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 
 def _guarded(prog: str, run) -> int:
-    try:
-        return run()
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; rerun the same command to resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except _user_errors() as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return EXIT_ERROR
+    """The project's one exit path (runtime.cli_errors): an interrupt resumes from the last checkpoint."""
+    from runtime.cli_errors import exit_status
+    from runtime.interrupt import RaiseOnSignal
+
+    return exit_status(prog, lambda _: run(), RaiseOnSignal(), _user_errors(),
+                       interrupted="interrupted; rerun the same command to resume")
 
 
 def train_main(argv: list[str] | None = None) -> int:
