@@ -205,14 +205,9 @@ def detector_feeds(frames: Sequence[np.ndarray]) -> list[Feeds]:
 # --- running graphs ------------------------------------------------------------------------------------
 def session(model: bytes | str | Path, threads: int = 2):
     """A CPU onnxruntime session on `threads` intra-op threads (quiet logs)."""
-    import onnxruntime as ort
+    from runtime.core.ort_session import ort_session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    return ort.InferenceSession(model if isinstance(model, bytes) else str(model), so,
-                                providers=["CPUExecutionProvider"])
+    return ort_session(model, threads)
 
 
 def run_all(model: bytes | str | Path, feeds: Sequence[Feeds], threads: int = 2) -> list[dict[str, np.ndarray]]:

@@ -173,12 +173,9 @@ def stamp(model: onnx.ModelProto, stage: ExportStage, simplify_note: str, precis
 
 
 def run_onnx(data: bytes | str | Path, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    import onnxruntime as ort
+    from runtime.core.ort_session import ort_session
 
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    src = data if isinstance(data, bytes) else str(data)
-    sess = ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+    sess = ort_session(data)
     names = [o.name for o in sess.get_outputs()]
     return dict(zip(names, sess.run(names, inputs)))
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import onnxruntime as ort
 
 from runtime.core.onnx_bytes import FLOAT, model, node, value_info
+from runtime.core.ort_session import ort_session
 
 
 def matmul_model(n: int, opset: int = 17) -> bytes:
@@ -22,11 +22,7 @@ def matmul_model(n: int, opset: int = 17) -> bytes:
 
 
 def _one_size(threads: int, n: int, repeats: int, providers: list[str] | None) -> list[float]:
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    sess = ort.InferenceSession(matmul_model(n), so, providers=providers or ["CPUExecutionProvider"])
+    sess = ort_session(matmul_model(n), threads, providers=providers)
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n), dtype=np.float32)
     b = rng.standard_normal((n, n), dtype=np.float32)

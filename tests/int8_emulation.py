@@ -98,7 +98,7 @@ def integer_operands(model: onnx.ModelProto) -> list[tuple[onnx.NodeProto, str, 
 
 def capture(model: onnx.ModelProto, names: list[str], feeds: dict) -> dict[str, np.ndarray]:
     """Run `model` with the named intermediate tensors exposed as outputs (no graph rewrites)."""
-    import onnxruntime as ort
+    from runtime.core.ort_session import ort_session
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
@@ -106,10 +106,7 @@ def capture(model: onnx.ModelProto, names: list[str], feeds: dict) -> dict[str, 
     for name in names:
         if name not in have:
             m.graph.output.append(onnx.ValueInfoProto(name=name))
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    so.log_severity_level = 3
-    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    sess = ort_session(m.SerializeToString(), optimization="disable")
     return dict(zip(names, sess.run(names, feeds)))
 
 

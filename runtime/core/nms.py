@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.core.onnx_bytes import FLOAT, INT64, model, node, value_info
+from runtime.core.ort_session import ort_session
 
 _INPUTS = ("boxes", "scores", "max_keep", "iou_threshold")
 
@@ -32,11 +33,7 @@ def nms_model() -> bytes:
 
 @lru_cache(maxsize=1)
 def _session() -> ort.InferenceSession:
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1  # the kernel is sequential; a pool would only add wake-ups
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    return ort.InferenceSession(nms_model(), so, providers=["CPUExecutionProvider"])
+    return ort_session(nms_model(), threads=1)  # the kernel is sequential; a pool would only add wake-ups
 
 
 def float32_threshold(iou_threshold: float) -> np.float32:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import onnxruntime as ort
 
+from runtime.core.ort_session import ort_session
+from runtime.core.ort_session import session_options as core_session_options
 from runtime.engines.base import EngineOptions, OpenedModel
 from runtime.session import RuntimeModelError
 
@@ -52,21 +54,20 @@ def provider_list(choice: str) -> list[str]:
     return [main, *(p for p in HELPERS[choice] if p in available)]
 
 
-def session_options(threads: int, allow_spinning: bool | None = None,
-                    denormals_as_zero: bool | None = None) -> ort.SessionOptions:
-    """The one place every onnxruntime session's options are made (defaults: the measured choice above)."""
+def session_settings(threads: int, allow_spinning: bool | None = None,
+                     denormals_as_zero: bool | None = None) -> dict:
+    """The runtime's keywords for runtime.core.ort_session (defaults: the measured choice above)."""
     if threads < 1:
         raise RuntimeModelError(f"--threads must be at least 1, got {threads}")
-    spin = ALLOW_SPINNING if allow_spinning is None else allow_spinning
-    daz = DENORMALS_AS_ZERO if denormals_as_zero is None else denormals_as_zero
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.log_severity_level = 3
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    so.add_session_config_entry("session.set_denormal_as_zero", "1" if daz else "0")
-    return so
+    return {"threads": threads,
+            "allow_spinning": ALLOW_SPINNING if allow_spinning is None else allow_spinning,
+            "denormals_as_zero": DENORMALS_AS_ZERO if denormals_as_zero is None else denormals_as_zero}
+
+
+def session_options(threads: int, allow_spinning: bool | None = None,
+                    denormals_as_zero: bool | None = None) -> ort.SessionOptions:
+    """The runtime's session options (one inter-op thread, quiet logs), made by runtime.core.ort_session."""
+    return core_session_options(**session_settings(threads, allow_spinning, denormals_as_zero))
 
 
 def check(choice: str, options: EngineOptions) -> None:
@@ -92,7 +93,7 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
     try:
         with warnings.catch_warnings():  # an unusable provider is reported below, as an error
             warnings.simplefilter("ignore")
-            sess = ort.InferenceSession(str(path), session_options(threads), providers=providers)
+            sess = ort_session(path, providers=providers, **session_settings(threads))
     except RuntimeModelError:
         raise
     except Exception as e:  # onnxruntime raises several private exception types
