@@ -17,9 +17,10 @@ from runtime.session import RuntimeModelError, StageSession
 
 
 def resample_rule(facts: dict, where: str = "model") -> str:
-    """The resize a file says its net was fed, from its facts' machine-readable "resample" key (1.1):
-    Pillow's antialiased BILINEAR or BICUBIC, or cv2.INTER_LINEAR. A file without the key (1.0) is read
-    by its exact "resize" text: the authors' PIL depth rule, else cv2.INTER_LINEAR (their pose input)."""
+    """The resize a file says its net was fed, from its facts' machine-readable "resample" key (depth 1.1,
+    pose and detector 1.2): Pillow's antialiased BILINEAR or BICUBIC, or cv2.INTER_LINEAR. A file without
+    the key is read by its exact "resize" text: the authors' PIL depth rule, else cv2.INTER_LINEAR (their
+    pose input, YOLOv7's letterbox)."""
     rule = facts.get("resample")
     if rule is None:
         return LEGACY_RESAMPLE.get(str(facts.get("resize", "")), "cv2_linear")
@@ -198,6 +199,7 @@ class DetectorModel:
             raise RuntimeModelError(f"{stage.path.name}: the detector input must be square, metadata says {w}x{h}")
         self.size = w
         self.pad_value = int(_fact(stage, stage.facts, "letterbox_pad_value"))
+        self.resample = resample_rule(stage.facts, stage.path.name)  # 1.2 key; older files: cv2_linear
         self.conf = float(_fact(stage, stage.facts, "conf_threshold"))
         self.iou = float(_fact(stage, stage.facts, "iou_threshold"))
         if not (0.0 <= self.conf <= 1.0 and 0.0 <= self.iou <= 1.0):
@@ -216,7 +218,7 @@ class DetectorModel:
 
     def __call__(self, frame_rgb: np.ndarray) -> DetectedObject | None:
         d = self.detection
-        image, box = d.letterbox(frame_rgb, self.size, self.pad_value)
+        image, box = d.letterbox(frame_rgb, self.size, self.pad_value, resample=self.resample)
         feeds = {"images": d.to_input(image), **self.extra_feeds}
         if self.graph_nms:
             (detections,) = d.graph_detections(self.stage.run(feeds, ["detections"])["detections"], [box])

@@ -17,7 +17,7 @@ import pytest
 
 from runtime.cli import main
 from runtime.core.cpu import available_cpus, cgroup_cpu_limit
-from runtime.core.facts import H2O_ACTIONS, H2O_OBJECTS
+from runtime.core.facts import H2O_ACTIONS, H2O_OBJECTS, stage_facts
 from runtime.core.frame_vector import sample_indices
 from runtime.outputs import FINAL_NAMES
 from runtime.progress import format_seconds, render_line
@@ -499,6 +499,45 @@ def test_constants_come_from_the_metadata(models, tmp_path, capsys):
     # and the untouched folder's default threshold does mask: the answers differ
     assert run_cli(capsys, *common[:-1], models, "--out", tmp_path / "c")[0] == 0
     assert [f["hands"] for f in read_jsonl(tmp_path / "c" / "frames.jsonl")] != [f["hands"] for f in a]
+
+
+def as_older_contract(models: Path, file: str, version: str, edit) -> None:
+    """Stamp a file as an older minor contract version (metadata and manifest) after editing its facts."""
+    import hashlib
+
+    import onnx
+
+    model = onnx.load(str(models / file))
+    for prop in model.metadata_props:
+        if prop.key == "sharp.facts":
+            facts = json.loads(prop.value)
+            edit(facts)
+            prop.value = json.dumps(facts)
+        elif prop.key == "sharp.contract_version":
+            prop.value = version
+    onnx.save(model, str(models / file))
+    edit_manifest(models, file, contract_version=version,
+                  sha256=hashlib.sha256((models / file).read_bytes()).hexdigest())
+
+
+def test_pose_and_detector_files_without_a_resample_key_run_as_before(models, tmp_path, capsys):
+    """1.2 adds "resample" to pose and detector facts; a 1.1 or 1.0 file without it still reads as cv2_linear."""
+    assert stage_facts("pose")["resample"] == stage_facts("detector")["resample"] == "cv2_linear"
+    frames = write_frames(tmp_path / "rgb", 3)
+    old = copy_models(models, tmp_path / "old")
+    for file, version in (("pose.onnx", "1.1"), ("detector.onnx", "1.0")):
+        as_older_contract(old, file, version, lambda f: f.pop("resample"))
+    other = copy_models(models, tmp_path / "other", stages=("depth", "pose", "action"))
+    restamp(other, "pose.onnx", "pose", lambda f: f.update(resample="pil_bilinear"))
+    runs = {}
+    for name, folder in (("new", models), ("old", old), ("other", other)):
+        assert run_cli(capsys, frames, "--intrinsics", SAMPLE_CAM, "--models", folder, "--out", tmp_path / name)[0] == 0
+        runs[name] = read_jsonl(tmp_path / name / "frames.jsonl")
+    assert [f["hands"] for f in runs["old"]] == [f["hands"] for f in runs["new"]]
+    assert [f["object"] for f in runs["old"]] == [f["object"] for f in runs["new"]]
+    assert any(f["object"] is not None for f in runs["new"])  # the detector's letterbox path did run
+    # the key is read, not assumed: the same pose file told it was fed Pillow's resize answers otherwise
+    assert [f["hands"] for f in runs["other"]] != [f["hands"] for f in runs["new"]]
 
 
 def test_no_depth_mode_runs_unmasked(models, tmp_path, capsys):

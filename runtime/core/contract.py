@@ -10,13 +10,28 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-CONTRACT_VERSION = "1.1"
+from runtime.core.facts import (
+    CLIP_LENGTH,
+    DEPTH_INPUT_SIZE,
+    DETECTOR_INPUT_SIZE,
+    FRAME_VECTOR_LENGTH,
+    H2O_ACTIONS,
+    HEATMAP_SIZE,
+    NUM_JOINTS,
+    POSE_INPUT_SIZE,
+)
+
+CONTRACT_VERSION = "1.2"
 # 1.1 (additive; 1.0 files are read unchanged, they just lack what 1.1 adds):
 # - manifest entries: `parity` (per output field: error vs float64, torch fp32 noise, bound) and `verify`
 #   (the NAME.canary.npz file beside the model, its sha256, kind "parity" | "drift", samples, bounds):
 #   runtime.verify / sharp-check; a 1.0 entry has no canary and cannot be verified on the device.
 # - variants: metadata `sharp.validated_cpu` and `sharp.int8_format` (below), the same fields in the manifest.
 # - depth: the input/output size, backend and resize rule are the file's own facts (see DEPTH below).
+# 1.2 (additive; 1.1 and 1.0 files are read unchanged):
+# - pose and detector facts add "resample" (runtime.core.facts.RESAMPLE_RULES; both "cv2_linear"), the
+#   resize their input was made with, as depth facts have since 1.1; a file without it is read as before
+#   (its "resize" text, LEGACY_RESAMPLE, else cv2_linear).
 
 Dim = int | str  # an int is fixed, a string is a symbolic (dynamic) dimension
 
@@ -49,34 +64,41 @@ class StageContract:
 
 B = "batch"
 
+
+def rgb_input(name: str, size: int, how: str) -> TensorSpec:
+    """A square (B,3,size,size) RGB input in [0,1]: the frame `how` (resized, squashed) to size x size."""
+    return TensorSpec(name, (B, 3, size, size), doc=f"RGB in [0,1], the frame {how} to {size}x{size}")
+
+
 POSE = StageContract(
     stage="pose",
     doc="SHARP-masked EffHandEgoNet3D with in-graph resize, masking, normalisation and pinhole lifting.",
     inputs=(
-        TensorSpec("image", (B, 3, 512, 512), doc="RGB in [0,1], the frame already resized to 512x512"),
+        rgb_input("image", POSE_INPUT_SIZE, "already resized"),
         TensorSpec("depth", (B, 1, "depth_h", "depth_w"), doc="relative inverse depth at any size"),
         TensorSpec("K", (B, 3, 3), doc="pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]] of the original frame"),
         TensorSpec("image_size", (B, 2), doc="(W, H) of the original frame in pixels"),
         TensorSpec("threshold", (1,), doc="keep pixels with depth / per-image max >= threshold"),
     ),
     outputs=(
-        TensorSpec("heatmaps", (B, 42, 128, 128), doc="sigmoid heatmaps, left hand joints first"),
+        TensorSpec("heatmaps", (B, NUM_JOINTS, HEATMAP_SIZE, HEATMAP_SIZE),
+                   doc="sigmoid heatmaps, left hand joints first"),
         TensorSpec("handedness", (B, 2, 2), doc="logits (left, right) x (absent, present)"),
-        TensorSpec("z", (B, 42), doc="per-joint camera-space depth in mm"),
-        TensorSpec("uv", (B, 42, 2), doc="soft-argmax joints in original-frame pixels"),
-        TensorSpec("xyz", (B, 42, 3), doc="camera-space joints in mm"),
+        TensorSpec("z", (B, NUM_JOINTS), doc="per-joint camera-space depth in mm"),
+        TensorSpec("uv", (B, NUM_JOINTS, 2), doc="soft-argmax joints in original-frame pixels"),
+        TensorSpec("xyz", (B, NUM_JOINTS, 3), doc="camera-space joints in mm"),
     ),
 )
 
 ACTION = StageContract(
     stage="action",
-    doc="SHARP Hand3DActionTransformer over one clip of 20 frame vectors.",
-    inputs=(TensorSpec("frames", (B, 20, 135), doc="frame vectors, layout in metadata"),),
-    outputs=(TensorSpec("logits", (B, 36), doc="action logits, class index = H2O action_label - 1"),),
+    doc=f"SHARP Hand3DActionTransformer over one clip of {CLIP_LENGTH} frame vectors.",
+    inputs=(TensorSpec("frames", (B, CLIP_LENGTH, FRAME_VECTOR_LENGTH), doc="frame vectors, layout in metadata"),),
+    outputs=(TensorSpec("logits", (B, len(H2O_ACTIONS)), doc="action logits, class index = H2O action_label - 1"),),
 )
 
 # 1.1: the depth stage's image/depth size is the file's own (depth_contract(size)); 384 for DPT-Hybrid.
-def depth_contract(size: int = 384,
+def depth_contract(size: int = DEPTH_INPUT_SIZE,
                    doc: str = "DPT-Hybrid (MiDaS v3) relative inverse depth; the graph applies (x - 0.5) / 0.5."
                    ) -> StageContract:
     """The depth stage at a square input size.
@@ -87,7 +109,7 @@ def depth_contract(size: int = 384,
     return StageContract(
         stage="depth",
         doc=doc,
-        inputs=(TensorSpec("image", (B, 3, size, size), doc=f"RGB in [0,1], the frame squashed to {size}x{size}"),),
+        inputs=(rgb_input("image", size, "squashed"),),
         outputs=(TensorSpec("depth", (B, size, size), doc="relative inverse depth (larger = nearer)"),),
     )
 
@@ -98,19 +120,19 @@ FRAME = StageContract(
     stage="frame",
     doc="Fused per-frame graph: depth + SHARP mask + pose in one graph.",
     inputs=(
-        TensorSpec("image_depth", (B, 3, 384, 384), doc="RGB in [0,1], the frame squashed to 384x384"),
-        TensorSpec("image", (B, 3, 512, 512), doc="RGB in [0,1], the frame resized to 512x512"),
+        rgb_input("image_depth", DEPTH_INPUT_SIZE, "squashed"),
+        rgb_input("image", POSE_INPUT_SIZE, "resized"),
         TensorSpec("K", (B, 3, 3)),
         TensorSpec("image_size", (B, 2)),
         TensorSpec("threshold", (1,)),
     ),
-    outputs=POSE.outputs + (TensorSpec("depth", (B, 384, 384)),),
+    outputs=POSE.outputs + (TensorSpec("depth", (B, DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE)),),
 )
 
 DETECTOR = StageContract(
     stage="detector",
-    doc="YOLOv7 decoded pre-NMS predictions on a 640x640 letterboxed frame.",
-    inputs=(TensorSpec("images", (B, 3, 640, 640), doc="RGB in [0,1], letterboxed"),),
+    doc=f"YOLOv7 decoded pre-NMS predictions on a {DETECTOR_INPUT_SIZE}x{DETECTOR_INPUT_SIZE} letterboxed frame.",
+    inputs=(TensorSpec("images", (B, 3, DETECTOR_INPUT_SIZE, DETECTOR_INPUT_SIZE), doc="RGB in [0,1], letterboxed"),),
     outputs=(
         TensorSpec("predictions", (B, "anchors", "5+nc"), doc="xywh (input px), objectness, class scores"),
     ),

@@ -22,11 +22,13 @@ from runtime.core.facts import (
     DETECTOR_IOU_THRESHOLD,
     DETECTOR_MAX_DETECTIONS,
     DETECTOR_MAX_NMS_CANDIDATES,
+    DETECTOR_RESAMPLE,
     FRAME_VECTOR_LAYOUT,
     H2O_OBJECTS,
     LETTERBOX_PAD_VALUE,
 )
 from runtime.core.nms import best_first, greedy_nms
+from runtime.core.resize import Resample, resize_rgb
 
 MAX_DETECTIONS = DETECTOR_MAX_DETECTIONS  # names the exporter uses
 MAX_NMS_CANDIDATES = DETECTOR_MAX_NMS_CANDIDATES
@@ -43,12 +45,14 @@ class Letterbox:
 
 
 def letterbox(frame: np.ndarray, size: int = DETECTOR_INPUT_SIZE, pad_value: int = LETTERBOX_PAD_VALUE,
-              auto: bool = False, stride: int = 32, scaleup: bool = True) -> tuple[np.ndarray, Letterbox]:
+              auto: bool = False, stride: int = 32, scaleup: bool = True,
+              resample: Resample = DETECTOR_RESAMPLE) -> tuple[np.ndarray, Letterbox]:
     """Resize keeping the aspect ratio (bilinear), pad to `size` x `size` with `pad_value`.
 
     As the official letterbox: r = min(size/h, size/w); the resized frame is round(w r) x round(h r);
     the padding d is split round(d/2 - 0.1) before and round(d/2 + 0.1) after. `auto` pads only to a
     multiple of `stride` (detect.py's rectangular input); the exported graph needs the square default.
+    `resample` is the file's resize rule (its facts' "resample"; YOLOv7's own is cv2.INTER_LINEAR).
     """
     if frame.ndim != 3 or frame.shape[2] != 3:
         raise ValueError(f"expected an HxWx3 frame, got shape {frame.shape}")
@@ -61,7 +65,7 @@ def letterbox(frame: np.ndarray, size: int = DETECTOR_INPUT_SIZE, pad_value: int
     if auto:
         dw, dh = dw % stride, dh % stride
     if (new_w, new_h) != (w, h):
-        frame = cv2.resize(frame, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+        frame = resize_rgb(frame, (new_w, new_h), resample)
     left, right = int(round(dw / 2 - 0.1)), int(round(dw / 2 + 0.1))
     top, bottom = int(round(dh / 2 - 0.1)), int(round(dh / 2 + 0.1))
     image = cv2.copyMakeBorder(frame, top, bottom, left, right, cv2.BORDER_CONSTANT,

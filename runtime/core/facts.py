@@ -40,19 +40,26 @@ IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 POSE_INPUT_SIZE = 512
 HEATMAP_SIZE = 128
-DEFAULT_THRESHOLD = 120.0 / 255.0  # keep pixels whose depth / per-image max >= this
+# The paper's mask threshold t = 120/255 (tuned for DPT-Hybrid): keep pixels whose depth / per-image max >= t.
+# The authors compare the depth map as uint8 (0..255) with 120; training draws from {0, 120} on that scale.
+DEFAULT_THRESHOLD_U8 = 120
+DEFAULT_THRESHOLD = DEFAULT_THRESHOLD_U8 / 255.0
+POSE_RESIZE = f"bilinear to {POSE_INPUT_SIZE}x{POSE_INPUT_SIZE} (cv2.INTER_LINEAR)"
+POSE_RESAMPLE = "cv2_linear"  # 1.2: albumentations' Resize, as the authors fed their pose net
 
 # --- Depth net (DPT-Hybrid, as the authors ran it through Hugging Face) -------------------------
 DEPTH_INPUT_SIZE = 384
 DEPTH_MEAN: tuple[float, float, float] = (0.5, 0.5, 0.5)
 DEPTH_STD: tuple[float, float, float] = (0.5, 0.5, 0.5)
+# The exact text 1.0 depth files carry (LEGACY_RESAMPLE looks it up): frozen, not derived.
 DEPTH_RESIZE = "PIL BILINEAR squash to 384x384, antialiased when shrinking, horizontal pass first"
 
 # --- Depth backends -------------------------------------------------------------------------------
 # 1.1: a depth file names its backend and its resize rule as machine-readable facts ("backend",
 # "resample"); a file without them is DPT-Hybrid (every 1.0 depth file is) and its rule is looked up from
-# its "resize" text in LEGACY_RESAMPLE. Resize rules: "pil_bilinear" / "pil_bicubic" are Pillow's
-# antialiased BILINEAR / BICUBIC squash (runtime.core.pil_resize, bit-exact), "cv2_linear" cv2.INTER_LINEAR.
+# its "resize" text in LEGACY_RESAMPLE (a pose or detector file without the key, 1.0/1.1: "cv2_linear"; 1.2
+# writes "resample" for them too). Resize rules: "pil_bilinear" / "pil_bicubic" are Pillow's antialiased
+# BILINEAR / BICUBIC squash (runtime.core.pil_resize, bit-exact), "cv2_linear" cv2.INTER_LINEAR.
 RESAMPLE_RULES: tuple[str, ...] = ("pil_bilinear", "pil_bicubic", "cv2_linear")
 LEGACY_RESAMPLE: dict[str, str] = {DEPTH_RESIZE: "pil_bilinear"}  # any other 1.0 text: "cv2_linear"
 DPT_HYBRID = "dpt-hybrid"
@@ -70,6 +77,7 @@ DEPTH_ANYTHING_RESAMPLE = "pil_bicubic"
 # --- Detector (YOLOv7) ----------------------------------------------------------------------------
 DETECTOR_INPUT_SIZE = 640
 LETTERBOX_PAD_VALUE = 114
+DETECTOR_RESAMPLE = "cv2_linear"  # 1.2: YOLOv7's letterbox resizes with cv2.INTER_LINEAR
 DETECTOR_CONF_THRESHOLD = 0.25
 DETECTOR_IOU_THRESHOLD = 0.45
 # Official YOLOv7 NMS bounds (utils/general.py non_max_suppression): candidates entering NMS (highest
@@ -121,9 +129,10 @@ def stage_facts(stage: str) -> dict:
             "mean": list(IMAGENET_MEAN),
             "std": list(IMAGENET_STD),
             "normalisation": "in graph: (x - mean) / std on RGB in [0,1]",
-            "resize": "bilinear to 512x512 (cv2.INTER_LINEAR)",
+            "resize": POSE_RESIZE,
             "default_threshold": DEFAULT_THRESHOLD,
             "z_unit": "mm",
+            "resample": POSE_RESAMPLE,  # 1.2
         }
     if stage == "action":
         return {
@@ -145,6 +154,7 @@ def stage_facts(stage: str) -> dict:
             "iou_threshold": DETECTOR_IOU_THRESHOLD,
             "object_names": list(H2O_OBJECTS),
             "class_to_object_id": "object id = class index + 1",
+            "resample": DETECTOR_RESAMPLE,  # 1.2
         }
     if stage == "frame":
         return {"depth": stage_facts("depth"), "pose": stage_facts("pose")}

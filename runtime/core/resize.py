@@ -43,13 +43,17 @@ def preprocess_depth(
         raise ValueError(f"expected an (H,W,3) RGB frame, got shape {frame.shape}")
     if frame.dtype != np.uint8:
         raise ValueError(f"expected a uint8 frame, got {frame.dtype}")
+    resized = resize_rgb(frame, size_wh, resample)
+    return np.ascontiguousarray(resized.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)
+
+
+def resize_rgb(frame: np.ndarray, size_wh: tuple[int, int], resample: Resample) -> np.ndarray:
+    """(H,W,3) uint8 -> (h,w,3) uint8 by one of the contract's resize rules (facts' "resample" key)."""
     size = (int(size_wh[0]), int(size_wh[1]))
     if resample == "pil_bilinear":
-        resized = resize_bilinear_pil(frame, size)
-    elif resample == "pil_bicubic":
-        resized = resize_bicubic_pil(frame, size)
-    elif resample == "cv2_linear":
-        resized = cv2.resize(frame, size, interpolation=cv2.INTER_LINEAR)
-    else:
-        raise ValueError(f"resample must be 'pil_bilinear', 'pil_bicubic' or 'cv2_linear', got {resample!r}")
-    return np.ascontiguousarray(resized.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)
+        return resize_bilinear_pil(frame, size)
+    if resample == "pil_bicubic":
+        return resize_bicubic_pil(frame, size)
+    if resample == "cv2_linear":
+        return cv2.resize(frame, size, interpolation=cv2.INTER_LINEAR)
+    raise ValueError(f"resample must be 'pil_bilinear', 'pil_bicubic' or 'cv2_linear', got {resample!r}")
