@@ -35,7 +35,7 @@ def boundary_pairs(pairs: int = 4000, seed: int = 0) -> tuple[int, int]:
     for _ in range(pairs):
         x, d = rng.uniform(0, 600), rng.uniform(0.5, 1.5)
         inter = 10 - d
-        length = inter / 0.45 - 10 + inter + rng.normal(0, 1e-5)  # union = inter / 0.45 for unit heights
+        length = inter / DETECTOR_IOU_THRESHOLD - 10 + inter + rng.normal(0, 1e-5)  # union = inter / IoU, unit heights
         cls = int(rng.integers(0, 8))
         p = np.zeros((1, 2, 13), np.float32)
         p[0, 0, :5] = [x + 5, 50.5, 10, 1, 0.9]
@@ -60,8 +60,8 @@ def best_ms(fn, runs: int = 5) -> float:
 def main() -> None:
     torch.set_num_threads(1)
     cv_wrong, runtime_wrong = boundary_pairs()
-    print(f"pairs at IoU 0.45: OpenCV disagrees with the reference on {cv_wrong} of 4000, the runtime on "
-          f"{runtime_wrong}")
+    print(f"pairs at IoU {DETECTOR_IOU_THRESHOLD}: OpenCV disagrees with the reference on {cv_wrong} of 4000, "
+          f"the runtime on {runtime_wrong}")
     for layout in LAYOUTS:
         p = synthetic_predictions(25000, layout)
         cands = detection.candidates(p[0])

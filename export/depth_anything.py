@@ -19,7 +19,7 @@ import torch
 
 from export.stage import ExportStage
 from runtime.core.contract import depth_contract
-from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, depth_facts
+from runtime.core.facts import DEFAULT_THRESHOLD_U8, DEPTH_ANYTHING_V2_SMALL, depth_facts
 from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything_v2, fix_input_size
 
 TRACE_BATCH = 1
@@ -86,7 +86,8 @@ def build(args: argparse.Namespace, size: int) -> list[ExportStage]:
                 "position_embeddings": f"resized bicubically from 37x37 to {size // 14}x{size // 14} before export",
                 "parity_oracle": {"reference": "float64 torch", "torch_fp32_max_abs_diff": oracle.torch_noise,
                                   "map_range": oracle.map_range},
-                "threshold_note": "default_threshold 120/255 was tuned for DPT-Hybrid; re-tune it for this backend",
+                "threshold_note": f"default_threshold {DEFAULT_THRESHOLD_U8}/255 was tuned for DPT-Hybrid; "
+                                  "re-tune it for this backend",
             },
         )
     ]

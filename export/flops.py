@@ -12,6 +12,8 @@ import math
 import onnx
 from onnx import shape_inference
 
+from runtime.core.facts import DEPTH_INPUT_SIZE
+
 
 def _shapes(model: onnx.ModelProto, batch: int, sizes: dict[str, int]) -> dict[str, list[int]]:
     """Every tensor's shape with the graph inputs pinned to concrete sizes (so Reshapes resolve)."""
@@ -33,7 +35,8 @@ def _shapes(model: onnx.ModelProto, batch: int, sizes: dict[str, int]) -> dict[s
     return shapes
 
 
-DEFAULT_SIZES = {"depth_h": 384, "depth_w": 384}  # pose.onnx's free depth-map size: the depth net's output
+# pose.onnx's free depth-map size: the depth net's output
+DEFAULT_SIZES = {"depth_h": DEPTH_INPUT_SIZE, "depth_w": DEPTH_INPUT_SIZE}
 
 
 def count_flops(model: onnx.ModelProto, batch: int = 1, sizes: dict[str, int] | None = None) -> int:

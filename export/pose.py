@@ -7,6 +7,7 @@ import argparse
 from export.samples import pose_inputs
 from export.stage import ExportStage
 from runtime.core.contract import POSE
+from runtime.core.facts import DEPTH_INPUT_SIZE
 from sharp_ref.effhandegonet3d import build_effhandegonet3d
 from sharp_ref.stages import PoseStage
 
@@ -24,7 +25,7 @@ def build(args: argparse.Namespace) -> list[ExportStage]:
         ExportStage(
             contract=POSE,
             module=PoseStage(net).eval(),
-            example_inputs=pose_inputs(batch=1, depth_hw=(384, 384)),
+            example_inputs=pose_inputs(batch=1, depth_hw=(DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE)),
             check_inputs=pose_inputs(batch=2, depth_hw=(360, 640), seed=1),
             weights=tag,
             source=source,

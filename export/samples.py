@@ -5,10 +5,18 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE_INPUT_SIZE
+from runtime.core.facts import (
+    CLIP_LENGTH,
+    DEFAULT_THRESHOLD,
+    DEPTH_INPUT_SIZE,
+    FRAME_VECTOR_LENGTH,
+    H2O_INTRINSICS,
+    POSE_INPUT_SIZE,
+)
 
 
-def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: int = 0) -> tuple[torch.Tensor, ...]:
+def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE),
+                seed: int = 0) -> tuple[torch.Tensor, ...]:
     """Image, a depth map with a near blob (so the mask is neither empty nor full), H2O K, size, threshold."""
     g = torch.Generator().manual_seed(seed)
     size = (POSE_INPUT_SIZE, POSE_INPUT_SIZE)
@@ -22,7 +30,7 @@ def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: in
     i = H2O_INTRINSICS
     K = torch.tensor([[i["fx"], 0.0, i["cx"]], [0.0, i["fy"], i["cy"]], [0.0, 0.0, 1.0]]).repeat(batch, 1, 1)
     size = torch.tensor([[float(i["width"]), float(i["height"])]]).repeat(batch, 1)
-    return image, depth, K, size, torch.tensor([120.0 / 255.0])
+    return image, depth, K, size, torch.tensor([DEFAULT_THRESHOLD])
 
 
 def action_inputs(batch: int = 2, seed: int = 0) -> tuple[torch.Tensor]:

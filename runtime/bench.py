@@ -23,7 +23,7 @@ import onnxruntime as ort
 from runtime.core import contract as C
 from runtime.core.atomic import atomic_write_bytes, atomic_write_text
 from runtime.core.cpu import available_cpus, cpu_info, isa_summary
-from runtime.core.facts import DEFAULT_THRESHOLD, H2O_INTRINSICS
+from runtime.core.facts import DEFAULT_THRESHOLD, DETECTOR_CONF_THRESHOLD, DETECTOR_IOU_THRESHOLD, H2O_INTRINSICS
 from runtime.core.validate import ValidationError, stage_list
 from runtime.gemm_peak import SIZES, measure_gemm_peak
 from runtime.models import depth_backend
@@ -57,7 +57,8 @@ def sample_feeds(stage: StageSession, batch: int = 1, seed: int = 0) -> dict[str
             f[..., 134] = rng.integers(1, 9, size=shape[0])[:, None]
             feeds[inp.name] = f
         elif inp.name in ("conf_threshold", "iou_threshold"):
-            feeds[inp.name] = np.array([0.25 if inp.name.startswith("conf") else 0.45], np.float32)
+            value = DETECTOR_CONF_THRESHOLD if inp.name.startswith("conf") else DETECTOR_IOU_THRESHOLD
+            feeds[inp.name] = np.array([value], np.float32)
         else:
             feeds[inp.name] = rng.random(shape, dtype=np.float32) * (50.0 if inp.name == "depth" else 1.0)
     return feeds

@@ -200,8 +200,8 @@ def threshold_notes(backend: str, threshold: float) -> list[str]:
     """The paper tuned t = 120/255 for DPT-Hybrid's maps; say so when another backend runs with it."""
     if backend == DPT_HYBRID or abs(threshold - DEFAULT_THRESHOLD) > 1e-9:
         return []
-    return [f"mask threshold {threshold:.4f} (120/255) was tuned for {DPT_HYBRID}; re-tune it (--threshold) "
-            f"for the {backend} depth backend"]
+    return [f"mask threshold {threshold:.4f} ({round(DEFAULT_THRESHOLD * 255)}/255) was tuned for {DPT_HYBRID}; "
+            f"re-tune it (--threshold) for the {backend} depth backend"]
 
 
 def engine_summary(sessions: dict[str, StageSession], options: EngineOptions | None = None) -> dict:

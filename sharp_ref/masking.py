@@ -11,6 +11,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from runtime.core.facts import DEFAULT_THRESHOLD_U8
+
 
 def mask_from_depth(depth: torch.Tensor, size: tuple[int, int], threshold: torch.Tensor) -> torch.Tensor:
     """(B,1,h,w) relative inverse depth -> (B,1,H,W) {0,1} keep-mask at `size` (H, W).
@@ -35,7 +37,8 @@ def quantise_depth(depth: np.ndarray) -> np.ndarray:
     return np.clip(d * 255.0 / m, 0, 255).astype(np.uint8)
 
 
-def authors_mask(depth_u8: np.ndarray, frame_hw: tuple[int, int], threshold_u8: int = 120) -> np.ndarray:
+def authors_mask(depth_u8: np.ndarray, frame_hw: tuple[int, int],
+                 threshold_u8: int = DEFAULT_THRESHOLD_U8) -> np.ndarray:
     """The authors' rule on the uint8 map: cv2 bilinear resize to the frame, keep q >= t (t = 0: keep all)."""
     import cv2
 

@@ -12,6 +12,7 @@ import json
 import sys
 from pathlib import Path
 
+from runtime.core.facts import DEFAULT_THRESHOLD_U8, POSE_INPUT_SIZE
 from sharp_ref.h2o import DETECTOR_DIR, PRED_POSE_DIR
 
 EXIT_ERROR = 1
@@ -53,7 +54,8 @@ def train_parser() -> argparse.ArgumentParser:
     pose = sub.add_parser("pose", help="EffHandEgoNet3D: SGD 0.1, momentum 0.9, batch 32, best by val MPJPE")
     _common(pose)
     _run_args(pose, 110, 32, 0.1, "50,60,70,80,90,100", 37)
-    pose.add_argument("--input-size", type=int, default=512, help="512 (SHARP); smaller only for experiments")
+    pose.add_argument("--input-size", type=int, default=POSE_INPUT_SIZE,
+                      help=f"{POSE_INPUT_SIZE} (SHARP); smaller only for experiments")
     pose.add_argument("--backbone-weights", type=Path, help="torchvision EfficientNetV2-S ImageNet file for the trunk")
     pose.add_argument("--freeze-backbone", action="store_true", help="train the heads only")
     pose.add_argument("--trunk", choices=["efficientnet_v2_s", "tiny"], default="efficientnet_v2_s",
@@ -101,9 +103,10 @@ def eval_parser() -> argparse.ArgumentParser:
         s.add_argument("--json", type=Path, help="also write the result here")
         s.add_argument("--limit", type=int, help="only the first N items of the split")
     pose = sub.choices["pose"]
-    pose.add_argument("--threshold", type=int, default=120, help="mask threshold on the uint8 map (default 120)")
+    pose.add_argument("--threshold", type=int, default=DEFAULT_THRESHOLD_U8,
+                      help=f"mask threshold on the uint8 map (default {DEFAULT_THRESHOLD_U8})")
     pose.add_argument("--no-mask", action="store_true")
-    pose.add_argument("--input-size", type=int, default=512)
+    pose.add_argument("--input-size", type=int, default=POSE_INPUT_SIZE)
     pose.add_argument("--trunk", choices=["efficientnet_v2_s", "tiny"], default="efficientnet_v2_s")
     pose.add_argument("--batch-size", type=int, default=8)
     pose.add_argument("--write-poses", type=Path,

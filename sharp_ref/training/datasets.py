@@ -15,6 +15,7 @@ from torch.utils.data import Dataset
 
 from runtime.core.facts import (
     CLIP_LENGTH,
+    DEFAULT_THRESHOLD_U8,
     HEATMAP_SIZE,
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -34,8 +35,8 @@ from sharp_ref.training.augment import (
     resize,
 )
 
-TRAIN_THRESHOLDS = (0, 120)  # drawn per sample; 0 = unmasked
-EVAL_THRESHOLDS = (120,)
+TRAIN_THRESHOLDS = (0, DEFAULT_THRESHOLD_U8)  # drawn per sample; 0 = unmasked
+EVAL_THRESHOLDS = (DEFAULT_THRESHOLD_U8,)
 HEATMAP_SIGMA = 3.0  # at 128x128; the authors blur a one-hot map with a 51x51 Gaussian of sigma 3
 HEATMAP_KERNEL = 51
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.core.facts import CLIP_LENGTH, JOINTS_PER_HAND, POSE_INPUT_SIZE
+from runtime.core.facts import CLIP_LENGTH, DEFAULT_THRESHOLD_U8, JOINTS_PER_HAND, POSE_INPUT_SIZE
 from runtime.core.frame_vector import sample_indices
 from runtime.core.metrics import HandErrorAccumulator, handedness_present, top1_accuracy
 from runtime.h2o import SUBMISSION_MODALITY, SUBMISSION_NAME, write_submission  # noqa: F401 (the format, torch-free)
@@ -63,7 +63,7 @@ def load_pose_model(weights: Path, input_size: int = POSE_INPUT_SIZE, trunk: str
 
 
 def evaluate_pose_torch(root: Path, frames: list[h2o.PoseFrame], weights: Path, input_size: int = POSE_INPUT_SIZE,
-                        trunk: str = "efficientnet_v2_s", threshold: int = 120, mask: bool = True,
+                        trunk: str = "efficientnet_v2_s", threshold: int = DEFAULT_THRESHOLD_U8, mask: bool = True,
                         batch_size: int = 8, device: str = "auto", write_poses: Path | None = None,
                         show_progress: bool = True, model=None) -> dict:
     import torch
@@ -100,12 +100,12 @@ def evaluate_pose_torch(root: Path, frames: list[h2o.PoseFrame], weights: Path, 
 
 # --- pose through onnxruntime ----------------------------------------------------------------------
 def onnx_session(path: Path):
-    import onnxruntime as ort
+    from runtime.core.ort_session import ort_session
 
     if not Path(path).is_file():
         raise TrainingError(f"{path}: no such ONNX file")
     try:
-        return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return ort_session(path)
     except Exception as e:  # onnxruntime raises its own types for unreadable graphs
         raise TrainingError(f"{path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
 
@@ -117,7 +117,7 @@ def static_size(session, name: str, axis: int, default: int) -> int:
     return default
 
 
-def evaluate_pose_onnx(root: Path, frames: list[h2o.PoseFrame], onnx_path: Path, threshold: int = 120,
+def evaluate_pose_onnx(root: Path, frames: list[h2o.PoseFrame], onnx_path: Path, threshold: int = DEFAULT_THRESHOLD_U8,
                        mask: bool = True, batch_size: int = 4, write_poses: Path | None = None,
                        show_progress: bool = True) -> dict:
     """pose.onnx on each frame: image (B,3,S,S) RGB [0,1], depth (B,1,384,384) = cached uint8 / 255, K, size."""
