@@ -9,8 +9,10 @@ from runtime.core.facts import (
     CLIP_LENGTH,
     DEFAULT_THRESHOLD,
     DEPTH_INPUT_SIZE,
+    FRAME_VECTOR_LAYOUT,
     FRAME_VECTOR_LENGTH,
     H2O_INTRINSICS,
+    H2O_OBJECTS,
     POSE_INPUT_SIZE,
 )
 
@@ -37,6 +39,7 @@ def action_inputs(batch: int = 2, seed: int = 0) -> tuple[torch.Tensor]:
     """Frame vectors in the value ranges real ones have (u/W, v/H in [0,1], z in m, label 1..8)."""
     g = torch.Generator().manual_seed(seed)
     frames = torch.rand(batch, CLIP_LENGTH, FRAME_VECTOR_LENGTH, generator=g)
-    frames[:, :, 2:126:3] *= 0.6  # z in metres
-    frames[:, :, 134] = torch.randint(1, 9, (batch, 1), generator=g).float()
+    hands_end, label = FRAME_VECTOR_LAYOUT["right_hand"][1], FRAME_VECTOR_LAYOUT["object_label"][0]
+    frames[:, :, 2:hands_end:3] *= 0.6  # z in metres
+    frames[:, :, label] = torch.randint(1, len(H2O_OBJECTS), (batch, 1), generator=g).float()
     return (frames,)
