@@ -280,7 +280,7 @@ def test_threads_follow_cgroup_quota_and_affinity(tmp_path):
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
     assert available_cpus(v1) == 1
     code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
-            "from runtime.session import available_cpus; print(available_cpus())")
+            "from runtime.core.cpu import available_cpus; print(available_cpus())")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
 
@@ -466,8 +466,9 @@ def test_without_a_detector_there_is_no_object(models, tmp_path, capsys):
     assert summary["stages"]["detector"] is None and any("no detector" in n for n in summary["notes"])
 
 
-def restamp(models: Path, file: str, stage: str, edit) -> None:
-    """Change a file's sharp.facts metadata and re-list its sha256, as a re-export with other constants would."""
+def restamp(models: Path, file: str, stage: str, edit, version: str | None = None) -> None:
+    """Change a file's sharp.facts metadata and re-list its sha256, as a re-export with other constants would;
+    `version` stamps it (metadata and manifest) as that older contract version too."""
     import hashlib
 
     import onnx
@@ -478,8 +479,11 @@ def restamp(models: Path, file: str, stage: str, edit) -> None:
             facts = json.loads(prop.value)
             edit(facts)
             prop.value = json.dumps(facts)
+        elif prop.key == "sharp.contract_version" and version is not None:
+            prop.value = version
     onnx.save(model, str(models / file))
-    edit_manifest(models, file, sha256=hashlib.sha256((models / file).read_bytes()).hexdigest())
+    stamp = {} if version is None else {"contract_version": version}
+    edit_manifest(models, file, sha256=hashlib.sha256((models / file).read_bytes()).hexdigest(), **stamp)
 
 
 def test_constants_come_from_the_metadata(models, tmp_path, capsys):
@@ -501,32 +505,13 @@ def test_constants_come_from_the_metadata(models, tmp_path, capsys):
     assert [f["hands"] for f in read_jsonl(tmp_path / "c" / "frames.jsonl")] != [f["hands"] for f in a]
 
 
-def as_older_contract(models: Path, file: str, version: str, edit) -> None:
-    """Stamp a file as an older minor contract version (metadata and manifest) after editing its facts."""
-    import hashlib
-
-    import onnx
-
-    model = onnx.load(str(models / file))
-    for prop in model.metadata_props:
-        if prop.key == "sharp.facts":
-            facts = json.loads(prop.value)
-            edit(facts)
-            prop.value = json.dumps(facts)
-        elif prop.key == "sharp.contract_version":
-            prop.value = version
-    onnx.save(model, str(models / file))
-    edit_manifest(models, file, contract_version=version,
-                  sha256=hashlib.sha256((models / file).read_bytes()).hexdigest())
-
-
 def test_pose_and_detector_files_without_a_resample_key_run_as_before(models, tmp_path, capsys):
     """1.2 adds "resample" to pose and detector facts; a 1.1 or 1.0 file without it still reads as cv2_linear."""
     assert stage_facts("pose")["resample"] == stage_facts("detector")["resample"] == "cv2_linear"
     frames = write_frames(tmp_path / "rgb", 3)
     old = copy_models(models, tmp_path / "old")
     for file, version in (("pose.onnx", "1.1"), ("detector.onnx", "1.0")):
-        as_older_contract(old, file, version, lambda f: f.pop("resample"))
+        restamp(old, file, file.removesuffix(".onnx"), lambda f: f.pop("resample"), version)
     other = copy_models(models, tmp_path / "other", stages=("depth", "pose", "action"))
     restamp(other, "pose.onnx", "pose", lambda f: f.update(resample="pil_bilinear"))
     runs = {}
