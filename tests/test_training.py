@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from runtime.core.facts import DEFAULT_THRESHOLD
 from sharp_ref import h2o
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.effhandegonet3d import EffHandEgoNet3D
@@ -170,7 +171,7 @@ def test_pose_eval_torch_and_onnx_agree(pose_run, synth, fit_splits, tmp_path):
     model.eval()
     onnx_path = tmp_path / "pose_small.onnx"
     inputs = (torch.rand(1, 3, 64, 64), torch.rand(1, 1, 384, 384), torch.eye(3)[None], torch.tensor([[1280.0, 720.0]]),
-              torch.tensor([0.47]))
+              torch.tensor([DEFAULT_THRESHOLD]))
     names = ["image", "depth", "K", "image_size", "threshold"]
     torch.onnx.export(SizedPoseStage(model).eval(), inputs, str(onnx_path), input_names=names,
                       output_names=["heatmaps", "handedness", "z", "uv", "xyz"], opset_version=17, dynamo=False,
