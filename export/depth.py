@@ -69,7 +69,7 @@ def build(args: argparse.Namespace) -> list[ExportStage]:
     return resolve(DEPTH_BACKENDS[backend].torch.export)(args, size)
 
 
-def build_dpt_hybrid(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> list[ExportStage]:
+def build_dpt(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> list[ExportStage]:
     """One ExportStage for DPT-Hybrid's depth.onnx; untrained (seeded init) when args.depth_weights is None."""
     weights = getattr(args, "depth_weights", None)
     model, tag = build_dpt_hybrid(weights)

@@ -5,10 +5,20 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from runtime.core.facts import CLIP_LENGTH, FRAME_VECTOR_LENGTH, H2O_INTRINSICS, POSE_INPUT_SIZE
+from runtime.core.facts import (
+    CLIP_LENGTH,
+    DEFAULT_THRESHOLD,
+    DEPTH_INPUT_SIZE,
+    FRAME_VECTOR_LAYOUT,
+    FRAME_VECTOR_LENGTH,
+    H2O_INTRINSICS,
+    H2O_OBJECTS,
+    POSE_INPUT_SIZE,
+)
 
 
-def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: int = 0) -> tuple[torch.Tensor, ...]:
+def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE),
+                seed: int = 0) -> tuple[torch.Tensor, ...]:
     """Image, a depth map with a near blob (so the mask is neither empty nor full), H2O K, size, threshold."""
     g = torch.Generator().manual_seed(seed)
     size = (POSE_INPUT_SIZE, POSE_INPUT_SIZE)
@@ -22,13 +32,14 @@ def pose_inputs(batch: int = 2, depth_hw: tuple[int, int] = (384, 384), seed: in
     i = H2O_INTRINSICS
     K = torch.tensor([[i["fx"], 0.0, i["cx"]], [0.0, i["fy"], i["cy"]], [0.0, 0.0, 1.0]]).repeat(batch, 1, 1)
     size = torch.tensor([[float(i["width"]), float(i["height"])]]).repeat(batch, 1)
-    return image, depth, K, size, torch.tensor([120.0 / 255.0])
+    return image, depth, K, size, torch.tensor([DEFAULT_THRESHOLD])
 
 
 def action_inputs(batch: int = 2, seed: int = 0) -> tuple[torch.Tensor]:
     """Frame vectors in the value ranges real ones have (u/W, v/H in [0,1], z in m, label 1..8)."""
     g = torch.Generator().manual_seed(seed)
     frames = torch.rand(batch, CLIP_LENGTH, FRAME_VECTOR_LENGTH, generator=g)
-    frames[:, :, 2:126:3] *= 0.6  # z in metres
-    frames[:, :, 134] = torch.randint(1, 9, (batch, 1), generator=g).float()
+    hands_end, label = FRAME_VECTOR_LAYOUT["right_hand"][1], FRAME_VECTOR_LAYOUT["object_label"][0]
+    frames[:, :, 2:hands_end:3] *= 0.6  # z in metres
+    frames[:, :, label] = torch.randint(1, len(H2O_OBJECTS), (batch, 1), generator=g).float()
     return (frames,)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from runtime.core import contract as C
 from runtime.core.cpu import available_cpus
-from runtime.core.facts import DEFAULT_THRESHOLD, DPT_HYBRID, FRAME_VECTOR_LAYOUT
+from runtime.core.facts import DEFAULT_THRESHOLD, DEFAULT_THRESHOLD_U8, DPT_HYBRID, FRAME_VECTOR_LAYOUT
 from runtime.engines.base import EngineOptions
 from runtime.models import ActionModel, DepthModel, DetectorModel, FusedFrameModel, PoseModel
 from runtime.session import RuntimeModelError, StageSession, open_stage, read_manifest
@@ -116,8 +116,8 @@ def threshold_notes(backend: str, threshold: float) -> list[str]:
     """The paper tuned t = 120/255 for DPT-Hybrid's maps; say so when another backend runs with it."""
     if backend == DPT_HYBRID or abs(threshold - DEFAULT_THRESHOLD) > 1e-9:
         return []
-    return [f"mask threshold {threshold:.4f} (120/255) was tuned for {DPT_HYBRID}; re-tune it (--threshold) "
-            f"for the {backend} depth backend"]
+    return [f"mask threshold {threshold:.4f} ({DEFAULT_THRESHOLD_U8}/255) was tuned for {DPT_HYBRID}; "
+            f"re-tune it (--threshold) for the {backend} depth backend"]
 
 
 def cache_note(sessions: dict[str, StageSession]) -> str | None:

@@ -126,7 +126,7 @@ DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
                  lambda size=None: F.depth_facts(F.DPT_HYBRID, size),
                  TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
                             read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
-                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt_hybrid")),
+                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt")),
     DepthBackend(F.DEPTH_ANYTHING_V2_SMALL, "Depth Anything V2 Small (DINOv2-S/14 + DPT head); multiples of 14",
                  lambda size=None: F.depth_facts(F.DEPTH_ANYTHING_V2_SMALL, size),
                  TorchParts(build="sharp_ref.depth_anything_v2:build_depth_anything_v2",

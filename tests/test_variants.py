@@ -14,8 +14,8 @@ same on a CPU with VNNI/AMX as on one without; kernel checks ask that integer ke
 
 from __future__ import annotations
 
-import dataclasses
 import argparse
+import dataclasses
 import json
 
 import cv2

@@ -32,9 +32,10 @@ Feeds = dict[str, np.ndarray]
 
 
 def resample_rule(facts: Mapping, where: str = "model") -> str:
-    """The resize a file says its net was fed, from its facts' machine-readable "resample" key (1.1):
-    Pillow's antialiased BILINEAR or BICUBIC, or cv2.INTER_LINEAR. A file without the key (1.0) is read
-    by its exact "resize" text: the authors' PIL depth rule, else cv2.INTER_LINEAR (their pose input)."""
+    """The resize a file says its net was fed, from its facts' machine-readable "resample" key (depth 1.1,
+    pose and detector 1.2): Pillow's antialiased BILINEAR or BICUBIC, or cv2.INTER_LINEAR. A file without
+    the key is read by its exact "resize" text: the authors' PIL depth rule, else cv2.INTER_LINEAR (their
+    pose input, YOLOv7's letterbox)."""
     rule = facts.get("resample")
     if rule is None:
         return LEGACY_RESAMPLE.get(str(facts.get("resize", "")), "cv2_linear")
@@ -120,7 +121,8 @@ def detector_inputs(frame_rgb: np.ndarray, facts: Mapping | None = None, graph_i
 
     facts = facts or {}
     size = input_size(facts, DETECTOR_INPUT_SIZE)[0]
-    image, box = detection.letterbox(frame_rgb, size, int(facts.get("letterbox_pad_value", LETTERBOX_PAD_VALUE)))
+    image, box = detection.letterbox(frame_rgb, size, int(facts.get("letterbox_pad_value", LETTERBOX_PAD_VALUE)),
+                                     resample=resample_rule(facts))
     feeds = {"images": detection.to_input(image)}
     if "conf_threshold" in graph_inputs:
         feeds["conf_threshold"] = threshold_input(float(facts.get("conf_threshold", DETECTOR_CONF_THRESHOLD)))
