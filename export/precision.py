@@ -147,16 +147,10 @@ def kernel_profile(model: bytes, feeds: Q.Feeds, threads: int = 2) -> dict[str, 
     """onnxruntime's profile of one run: per executed op type, {count, us}; shows which kernels run."""
     import os
 
-    import onnxruntime as ort
+    from runtime.core.ort_session import ort_session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
     with tempfile.TemporaryDirectory(prefix="sharp-prof-") as tmp:
-        so.enable_profiling = True
-        so.profile_file_prefix = os.path.join(tmp, "prof")
-        sess = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+        sess = ort_session(model, threads, profile_prefix=os.path.join(tmp, "prof"))
         sess.run(None, feeds)
         events = json.loads(Path(sess.end_profiling()).read_text())
     table: dict[str, dict[str, float]] = {}
