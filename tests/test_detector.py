@@ -441,6 +441,7 @@ def test_graph_nms_equals_reference_nms(tiny_export):
 
 def test_runtime_takes_the_graph_detections_as_they_are(tiny_export, monkeypatch):
     from export.writer import write_manifest
+    from runtime.core.nms import float32_threshold
     from runtime.models import DetectorModel
     from runtime.session import open_stage, read_manifest
 
@@ -451,7 +452,9 @@ def test_runtime_takes_the_graph_detections_as_they_are(tiny_export, monkeypatch
     assert model.graph_nms
     frame = (calibration_images(640, seed=9)[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     image, box = R.letterbox(frame)
-    out = stage.session.run(None, {"images": R.to_input(image), **model.extra_feeds})
+    thresholds = {"conf_threshold": np.array([stage.facts["conf_threshold"]], np.float32),
+                  "iou_threshold": np.array([float32_threshold(stage.facts["iou_threshold"])], np.float32)}
+    out = stage.session.run(None, {"images": R.to_input(image), **thresholds})
     want = R.choose_manipulated_object(R.graph_detections(out[1], [box])[0])
     assert want.object_id > 0
 
