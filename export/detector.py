@@ -27,7 +27,9 @@ from runtime.core.facts import (
     H2O_OBJECTS,
 )
 from sharp_ref import yolov7_nms
-from sharp_ref.yolov7 import STRIDES, YOLOv7, build_yolov7, calibration_images, default_names
+from sharp_ref.yolov7 import YOLOv7, build_yolov7, default_names
+from sharp_ref.yolov7_head import STRIDES
+from sharp_ref.yolov7_init import calibration_images
 from sharp_ref.yolov7_loading import model_from_checkpoint, read_detector_checkpoint
 
 

@@ -27,7 +27,7 @@ from runtime.core.facts import DEPTH_INPUT_SIZE, H2O_OBJECTS, HEATMAP_SIZE, NUM_
 from sharp_ref.action_transformer import build_action_transformer
 from sharp_ref.dpt_hybrid import DepthStage
 from sharp_ref.stages import ActionStage, FrameStage, PoseStage
-from sharp_ref.yolov7 import decode_level
+from sharp_ref.yolov7_head import decode_level
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_VIDEO = ROOT / "samples" / "sample.mp4"

@@ -25,7 +25,9 @@ from runtime.core import contract as C
 from runtime.core import detection as R
 from runtime.core.facts import DETECTOR_INPUT_SIZE, H2O_OBJECTS, LETTERBOX_PAD_VALUE
 from sharp_ref.checkpoints import CheckpointError
-from sharp_ref.yolov7 import build_yolov7, calibration_images, decode_level, to_deploy
+from sharp_ref.yolov7 import build_yolov7, to_deploy
+from sharp_ref.yolov7_head import decode_level
+from sharp_ref.yolov7_init import calibration_images
 from sharp_ref.yolov7_loading import describe_state_dict, model_from_checkpoint, read_detector_checkpoint
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "reference"

@@ -14,7 +14,8 @@ import torch
 
 from export import detector as D
 from export.writer import export_stage, run_onnx
-from sharp_ref.yolov7 import build_yolov7, calibration_images
+from sharp_ref.yolov7 import build_yolov7
+from sharp_ref.yolov7_init import calibration_images
 from tests.test_detector import official_classes, write_released
 
 
