@@ -25,19 +25,9 @@ from export.writer import export_stage, run_onnx, write_manifest
 from runtime.core import contract as C
 from runtime.core.resize import preprocess_depth
 from sharp_ref.checkpoints import CheckpointError
-from sharp_ref.dpt_hybrid import (
-    DepthStage,
-    DPTHybrid,
-    SelfAttention,
-    StdConv2dSame,
-    VitLayer,
-    build_dpt_hybrid,
-    fold_weight_standardisation,
-    init_dpt_hybrid,
-    same_padding,
-    standardise_weight,
-)
+from sharp_ref.dpt_hybrid import DepthStage, DPTHybrid, build_dpt_hybrid, fold_weight_standardisation, init_dpt_hybrid
 from sharp_ref.dpt_loading import midas_to_hf, read_dpt_hybrid_checkpoint, validate_dpt_hybrid_config
+from sharp_ref.dpt_vit_hybrid import SelfAttention, StdConv2dSame, VitLayer, same_padding, standardise_weight
 from tests.conftest import SHARED, manifest
 
 safetensors_torch = pytest.importorskip("safetensors.torch")
