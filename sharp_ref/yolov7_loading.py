@@ -369,9 +369,3 @@ def model_from_checkpoint(ckpt: DetectorCheckpoint, dtype: torch.dtype = torch.f
     sd = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in ckpt.state_dict.items()}
     load_into(model, sd, str(ckpt.path or "state dict"))
     return model.to(dtype).eval()
-
-
-def load_detector(path: str | Path, dtype: torch.dtype = torch.float32) -> tuple[YOLOv7, DetectorCheckpoint]:
-    """Read and build in one step."""
-    ckpt = read_detector_checkpoint(path)
-    return model_from_checkpoint(ckpt, dtype), ckpt

@@ -370,9 +370,6 @@ def test_manipulated_object_rules():
     authors = R.authors_choice(det)  # ascending C, B, A: first per class C (0), B (1); the last wins: B
     assert authors.object_id == 2 and authors.box == (30, 30, 60, 60)
     assert R.choose_manipulated_object(det[:0]) == R.NO_OBJECT == R.authors_choice(det[:0])
-    feats = R.object_features(R.ManipulatedObject((128, 72, 640, 360), 5, 0.9), (1280, 720))
-    np.testing.assert_allclose(feats, [0.1, 0.1, 0.5, 0.1, 0.1, 0.5, 0.5, 0.5, 5], rtol=1e-6)
-    assert not R.object_features(R.NO_OBJECT, (1280, 720)).any()
 
 
 def test_detect_postprocess_maps_to_frame():

@@ -22,7 +22,6 @@ from runtime.core.facts import (
     DETECTOR_IOU_THRESHOLD,
     DETECTOR_MAX_DETECTIONS,
     DETECTOR_MAX_NMS_CANDIDATES,
-    FRAME_VECTOR_LAYOUT,
     H2O_OBJECTS,
     LETTERBOX_PAD_VALUE,
 )
@@ -267,15 +266,3 @@ def authors_choice(detections: np.ndarray) -> ManipulatedObject:
     chosen = list(first.values())[-1]
     return ManipulatedObject(box=tuple(float(v) for v in chosen[:4]), object_id=int(chosen[5]) + 1,
                              score=float(chosen[4]))
-
-
-def object_features(obj: ManipulatedObject, frame_size: tuple[int, int]) -> np.ndarray:
-    """The frame vector's object slots (9 values): the box corners (xmin,ymin) (xmax,ymin) (xmin,ymax)
-    (xmax,ymax) each as (x/W, y/H), then the object id as a raw number. No object: all zeros."""
-    start, stop = FRAME_VECTOR_LAYOUT["object_box"]
-    assert stop - start == 8 and FRAME_VECTOR_LAYOUT["object_label"] == (stop, stop + 1)
-    w, h = frame_size
-    x1, y1, x2, y2 = obj.box
-    corners = [(x1, y1), (x2, y1), (x1, y2), (x2, y2)]
-    values = [v for x, y in corners for v in (x / w, y / h)] + [float(obj.object_id)]
-    return np.asarray(values, dtype=np.float32)
