@@ -10,8 +10,8 @@ Accepted:
 Both HF key spellings load: transformers 5 names the attention projections `attention.{q,k,v,o}_proj`
 (the project's reference manifest), files saved by transformers 4 (the hub's own) say
 `attention.attention.{query,key,value}` and `attention.output.dense`; those are renamed, nothing else.
-Folder and file reading are DPT-Hybrid's (`sharp_ref.dpt_loading`); problems raise `CheckpointError`
-naming the file and what does not fit.
+Folder and file reading are shared with DPT-Hybrid (`sharp_ref.hf_checkpoint`); problems raise
+`CheckpointError` naming the file and what does not fit.
 """
 
 from __future__ import annotations
@@ -23,12 +23,22 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from sharp_ref.checkpoints import CheckpointError, load_into, read_safetensors, read_state_dict, sha256_file
+from sharp_ref.checkpoints import CheckpointError, load_into
 from sharp_ref.depth_anything_v2 import (
-    FUSION, HEAD_HIDDEN, HEADS, HIDDEN, LAYERS, LN_EPS, MAX_DEPTH, NECK_WIDTHS, OUT_INDICES, PATCH,
-    PRETRAINED_GRID, REASSEMBLE_FACTORS,
+    FUSION,
+    HEAD_HIDDEN,
+    HEADS,
+    HIDDEN,
+    LAYERS,
+    LN_EPS,
+    MAX_DEPTH,
+    NECK_WIDTHS,
+    OUT_INDICES,
+    PATCH,
+    PRETRAINED_GRID,
+    REASSEMBLE_FACTORS,
 )
-from sharp_ref.dpt_loading import config_value_equal, read_hf_folder, resolve_hub_cache
+from sharp_ref.hf_checkpoint import config_mismatches, config_value_equal, read_hf_checkpoint
 
 PREFIXES = ("backbone.", "neck.", "head.")
 
@@ -89,11 +99,7 @@ def validate_depth_anything_config(config: Mapping, source: str) -> None:
         hint = " (use --depth-backend dpt-hybrid for DPT checkpoints)" if model_type == "dpt" else ""
         raise CheckpointError(
             f"{source}: describes a {model_type!r} model, not Depth Anything (model_type 'depth_anything'){hint}")
-    problems = []
-    for key, (needed, default) in DEPTH_ANYTHING_REQUIRED.items():
-        value = config.get(key, default)
-        if not config_value_equal(value, needed):
-            problems.append(f"{key} is {value!r}, Depth Anything V2 Small has {needed!r}")
+    problems = config_mismatches(config, DEPTH_ANYTHING_REQUIRED, "Depth Anything V2 Small")
     if config.get("backbone") or config.get("use_timm_backbone"):
         problems.append(f"a named/timm backbone ({config.get('backbone')!r}) instead of the built-in DINOv2")
     backbone = config.get("backbone_config")
@@ -103,10 +109,7 @@ def validate_depth_anything_config(config: Mapping, source: str) -> None:
     elif backbone.get("model_type") != "dinov2":
         problems.append(f"backbone_config is a {backbone.get('model_type')!r} backbone, not 'dinov2'")
     else:
-        for key, (needed, default) in DINOV2_REQUIRED.items():
-            value = backbone.get(key, default)
-            if not config_value_equal(value, needed):
-                problems.append(f"backbone_config.{key} is {value!r}, Depth Anything V2 Small has {needed!r}")
+        problems += config_mismatches(backbone, DINOV2_REQUIRED, "Depth Anything V2 Small", prefix="backbone_config.")
         indices = _out_indices(backbone)
         if indices is None or not config_value_equal(indices, list(OUT_INDICES)):
             problems.append(f"backbone_config.out_indices is {indices!r}, Depth Anything V2 Small has "
@@ -131,15 +134,7 @@ def to_current_layout(sd: Mapping[str, torch.Tensor], source: str) -> dict[str, 
 
 def read_depth_anything_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], str, str]:
     """A folder or file -> (state dict in the current HF layout, sha256 of the weights, description)."""
-    path = Path(path)
-    if path.is_dir():
-        path = resolve_hub_cache(path)
-        sd, digest, source = read_hf_folder(path, validate_depth_anything_config)
-    elif path.is_file():
-        sd = read_safetensors(path) if path.suffix == ".safetensors" else read_state_dict(path)
-        digest, source = sha256_file(path), str(path)
-    else:
-        raise CheckpointError(f"{path}: no such Depth Anything checkpoint file or folder")
+    sd, digest, source = read_hf_checkpoint(path, validate_depth_anything_config, "Depth Anything")
     return to_current_layout(sd, source), digest, source
 
 

@@ -9,14 +9,13 @@ Accepted:
 - the original MiDaS/DPT release (`dpt_hybrid_384.pt`, `dpt_hybrid-midas-501f0c75.pt`): timm/MiDaS key
   names, translated by `midas_to_hf` (the fused `attn.qkv` is split into query/key/value).
 
-Nothing is unpickled beyond tensors (`read_state_dict` / `read_safetensors`); problems raise
-`CheckpointError` naming the file and what does not fit.
+Folder and file reading are shared with the other hub model (`sharp_ref.hf_checkpoint`); this module
+holds DPT-Hybrid's own part: its config check and key layouts. Nothing is unpickled beyond tensors;
+problems raise `CheckpointError` naming the file and what does not fit.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -24,7 +23,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from sharp_ref.checkpoints import CheckpointError, load_into, read_safetensors, read_state_dict, sha256_file
+from sharp_ref.checkpoints import CheckpointError, load_into
+from sharp_ref.hf_checkpoint import config_mismatches, config_value_equal, read_hf_checkpoint
 
 HF_PREFIXES = ("dpt.", "neck.", "head.")
 MIDAS_PREFIXES = ("pretrained.", "scratch.")
@@ -164,17 +164,6 @@ BIT_REQUIRED: dict[str, tuple[object, object]] = {
 }
 
 
-def config_value_equal(a: object, b: object) -> bool:
-    """Config equality: strings case-insensitively ('SAME' == 'same'), lists item by item, bools exactly."""
-    if isinstance(a, str) and isinstance(b, str):
-        return a.lower() == b.lower()
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) == len(b) and all(config_value_equal(x, y) for x, y in zip(a, b))
-    if isinstance(a, bool) or isinstance(b, bool):
-        return a is b
-    return a == b
-
-
 def validate_dpt_hybrid_config(config: Mapping, source: str) -> None:
     """Raise CheckpointError unless `config` (a parsed config.json) describes Intel/dpt-hybrid-midas's net."""
     model_type = config.get("model_type")
@@ -185,11 +174,7 @@ def validate_dpt_hybrid_config(config: Mapping, source: str) -> None:
             f"{source}: a DPT config without is_hybrid (DPT-Large/Base or a BEiT/Swin/DINOv2 variant), "
             "not DPT-Hybrid"
         )
-    problems = []
-    for key, (needed, default) in DPT_REQUIRED.items():
-        value = config.get(key, default)
-        if not config_value_equal(value, needed):
-            problems.append(f"{key} is {value!r}, DPT-Hybrid has {needed!r}")
+    problems = config_mismatches(config, DPT_REQUIRED, "DPT-Hybrid")
     bias = config.get("use_bias_in_fusion_residual")
     if bias not in (None, True):
         problems.append(f"use_bias_in_fusion_residual is {bias!r}, DPT-Hybrid has biased fusion convs")
@@ -199,10 +184,7 @@ def validate_dpt_hybrid_config(config: Mapping, source: str) -> None:
     if bit is not None:
         if bit.get("model_type", "bit") != "bit":
             problems.append(f"backbone_config is a {bit.get('model_type')!r} backbone, DPT-Hybrid uses BiT")
-        for key, (needed, default) in BIT_REQUIRED.items():
-            value = bit.get(key, default)
-            if not config_value_equal(value, needed):
-                problems.append(f"backbone_config.{key} is {value!r}, DPT-Hybrid has {needed!r}")
+        problems += config_mismatches(bit, BIT_REQUIRED, "DPT-Hybrid", prefix="backbone_config.")
         widths = bit.get("hidden_sizes", [256, 512, 1024, 2048])
         if not config_value_equal(list(widths)[:3], [256, 512, 1024]):
             problems.append(f"backbone_config.hidden_sizes is {widths!r}, DPT-Hybrid starts [256, 512, 1024]")
@@ -211,94 +193,9 @@ def validate_dpt_hybrid_config(config: Mapping, source: str) -> None:
 
 
 # --- Reading ------------------------------------------------------------------------------------------
-HF_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
-
-
-JSON_FILE_CAP = 16 * 1024 * 1024  # a config.json or shard index is kilobytes; never read a device or a huge file
-
-
-def _read_json_text(path: Path) -> str:
-    from runtime.core.validate import InputFileError, read_text_capped
-
-    try:
-        return read_text_capped(path, JSON_FILE_CAP, "JSON file")
-    except InputFileError as e:
-        raise CheckpointError(str(e)) from None
-
-
-def _read_sharded(index: Path) -> tuple[dict[str, torch.Tensor], str]:
-    """A `*.index.json` naming shards: all shards merged, and a sha256 over the shards' own hashes."""
-    try:
-        weight_map = json.loads(_read_json_text(index))["weight_map"]
-        shards = sorted(set(weight_map.values()))
-    except (ValueError, KeyError, TypeError, AttributeError) as e:
-        raise CheckpointError(f"{index}: unreadable shard index ({e})") from None
-    sd: dict[str, torch.Tensor] = {}
-    digest = hashlib.sha256()
-    for name in shards:
-        shard = index.parent / name
-        if not shard.is_file():
-            raise CheckpointError(f"{index}: names shard {name}, which is missing")
-        sd.update(read_safetensors(shard) if shard.suffix == ".safetensors" else read_state_dict(shard))
-        digest.update(sha256_file(shard).encode())
-    return sd, digest.hexdigest()
-
-
-def read_hf_folder(folder: Path, validate: Callable[[Mapping, str], None] = validate_dpt_hybrid_config
-                   ) -> tuple[dict[str, torch.Tensor], str, str]:
-    """Check config.json with `validate` (DPT-Hybrid's by default), then read the weights:
-    (state dict, sha256, file description)."""
-    config_path = folder / "config.json"
-    if not config_path.is_file():
-        raise CheckpointError(f"{folder}: a folder without config.json is not a Hugging Face model folder")
-    try:
-        config = json.loads(_read_json_text(config_path))
-    except ValueError as e:
-        raise CheckpointError(f"{config_path}: not valid JSON ({e})") from None
-    if not isinstance(config, dict):
-        raise CheckpointError(f"{config_path}: not a model config (a JSON {type(config).__name__})")
-    validate(config, str(config_path))
-    for name in HF_WEIGHT_FILES:
-        path = folder / name
-        if path.is_file():
-            sd = read_safetensors(path) if path.suffix == ".safetensors" else read_state_dict(path)
-            return sd, sha256_file(path), str(path)
-        index = folder / f"{name}.index.json"
-        if index.is_file():
-            sd, digest = _read_sharded(index)
-            return sd, digest, str(index)
-    raise CheckpointError(f"{folder}: has config.json but none of {', '.join(HF_WEIGHT_FILES)}")
-
-
-def resolve_hub_cache(folder: Path) -> Path:
-    """A hub cache root (`models--<org>--<name>`, holding `snapshots/<rev>/`) -> its one snapshot."""
-    snapshots = folder / "snapshots"
-    if (folder / "config.json").exists() or not snapshots.is_dir():
-        return folder
-    revisions = sorted(p for p in snapshots.iterdir() if (p / "config.json").is_file())
-    if len(revisions) == 1:
-        return revisions[0]
-    if not revisions:
-        raise CheckpointError(f"{folder}: a hub cache folder with no complete snapshot under snapshots/")
-    raise CheckpointError(
-        f"{folder}: holds {len(revisions)} snapshots ({', '.join(p.name[:12] for p in revisions)}); "
-        "pass the one to use, snapshots/<revision>"
-    )
-
-
 def read_dpt_hybrid_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], str, str]:
     """A folder or file -> (state dict in HF layout, sha256 of the weights, description of the source)."""
-    path = Path(path)
-    if path.is_dir():
-        path = resolve_hub_cache(path)
-        sd, digest, source = read_hf_folder(path)
-    elif path.is_file():
-        sd = read_safetensors(path) if path.suffix == ".safetensors" else read_state_dict(path)
-        digest, source = sha256_file(path), str(path)
-    elif path.exists():
-        raise CheckpointError(f"{path}: not a file or a folder (a device, FIFO or socket)")
-    else:
-        raise CheckpointError(f"{path}: no such DPT-Hybrid checkpoint file or folder")
+    sd, digest, source = read_hf_checkpoint(path, validate_dpt_hybrid_config, "DPT-Hybrid")
     return to_hf_layout(sd, source), digest, source
 
 
