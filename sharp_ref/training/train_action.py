@@ -9,9 +9,7 @@ as theirs) is saved as `checkpoint_best.pth`, loadable by `build_action_transfor
 
 from __future__ import annotations
 
-import math
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,11 +20,10 @@ from torch.utils.data import DataLoader
 
 from sharp_ref import h2o
 from sharp_ref.action_transformer import Hand3DActionTransformer, build_action_transformer
-from sharp_ref.training import (METRICS_NAME, MetricsLog, TrainingError, load_last, progress, restore,
-                                save_best, save_last, set_lr, start_run, step_lr)
+from sharp_ref.training import TrainingError, progress, start_run
 from sharp_ref.training.augment import ActionAugmentation
 from sharp_ref.training.datasets import ActionClips
-from sharp_ref.training.train_pose import _plain
+from sharp_ref.training.loop import BatchResult, BestBy, run_epochs
 
 AUTHORS_MILESTONES = (500, 700, 900, 1100)
 AUTHORS_SEED = 42  # cfgs/ar_train.yaml seed_num
@@ -110,55 +107,21 @@ def train_action(cfg: ActionTrainConfig) -> dict:
     model = model.to(device)
     add_training_dropout(model, cfg.encoder_dropout, cfg.head_dropout)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, best, stale = 0, -math.inf, 0
-    state = load_last(out) if cfg.resume else None
-    if state is not None:
-        restore(state, model, optimizer)
-        start, best, stale = int(state["epoch"]) + 1, float(state["best"]), int(state.get("stale", 0))
-    log = MetricsLog(out / METRICS_NAME, truncate_after_epoch=start - 1 if state is not None else None)
-    val_loader = DataLoader(val_set, cfg.batch_size, shuffle=False, num_workers=cfg.workers)
-    summary: dict = {"epochs_run": 0, "best_val_accuracy": best}
-    bar = progress(cfg.epochs - start, cfg.show_progress)  # clips are tiny: one bar over epochs
-    for epoch in range(start, cfg.epochs):
-        t0 = time.monotonic()
-        lr = step_lr(cfg.lr, epoch, cfg.milestones, cfg.gamma)
-        set_lr(optimizer, lr)
-        train_set.set_epoch(epoch)
-        shuffle = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
-        loader = DataLoader(train_set, cfg.batch_size, shuffle=True, generator=shuffle, num_workers=cfg.workers)
-        model.train()
-        total, seen, correct = 0.0, 0, 0
-        for batch in loader:
-            logits = model(batch["frames"].to(device))
-            labels = batch["label"].to(device)
-            loss = F.cross_entropy(logits, labels)
-            if not torch.isfinite(loss):
-                raise TrainingError(f"epoch {epoch}: the loss is not finite; lower the lr")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total += float(loss.detach()) * len(labels)
-            correct += int((logits.argmax(1) == labels).sum())
-            seen += len(labels)
-        logits, labels, _ = predict(model, val_loader, device)
-        val_loss = float(F.cross_entropy(logits, labels))
-        val_acc = float((logits.argmax(1) == labels).float().mean())
-        improved = val_acc >= best
-        if improved:
-            best, stale = val_acc, 0
-            save_best(model, out)
-        else:
-            stale += 1
-        record = {"epoch": epoch, "lr": lr, "train_loss": total / max(1, seen), "train_accuracy": correct / max(1, seen),
-                  "val_loss": val_loss, "val_accuracy": val_acc, "best_val_accuracy": best, "improved": improved,
-                  "seconds": round(time.monotonic() - t0, 3)}
-        save_last(out, model, optimizer, epoch, best, {"stale": stale, "config": _plain(cfg)})
-        log.write(record)
-        summary = {**record, "epochs_run": summary["epochs_run"] + 1}
-        bar.update(epoch - start + 1)
-        if cfg.early_stopping is not None and stale > cfg.early_stopping:
-            break
-    bar.close()
+
+    def step(batch: dict) -> BatchResult:
+        logits = model(batch["frames"].to(device))
+        labels = batch["label"].to(device)
+        loss = F.cross_entropy(logits, labels)
+        return BatchResult(loss, len(labels), {"loss": float(loss.detach()) * len(labels),
+                                               "accuracy": int((logits.argmax(1) == labels).sum())})
+
+    def validate(loader: DataLoader) -> dict[str, float]:
+        logits, labels, _ = predict(model, loader, device)
+        return {"val_loss": float(F.cross_entropy(logits, labels)),
+                "val_accuracy": float((logits.argmax(1) == labels).float().mean())}
+
+    summary = run_epochs(cfg, out, model, optimizer, train_set, val_set, step, validate,
+                         BestBy("val_accuracy", lower_is_better=False), bar_over="epochs")  # clips are tiny
     if cfg.show_progress and summary["epochs_run"]:
-        print(f"best val accuracy {best:.4f}; checkpoint in {out}", file=sys.stderr)
+        print(f"best val accuracy {summary['best_val_accuracy']:.4f}; checkpoint in {out}", file=sys.stderr)
     return summary

@@ -10,8 +10,7 @@ heads sized to the smaller trunk map) for quick experiments and tests; its check
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -25,20 +24,13 @@ from sharp_ref.effhandegonet3d import EffHandEgoNet3D, build_effhandegonet3d
 from sharp_ref.efficientnet_v2 import HEAD_CH
 from sharp_ref.geometry import lift, soft_argmax, to_pixels
 from sharp_ref.training import (
-    METRICS_NAME,
-    MetricsLog,
     TrainingError,
-    load_last,
     progress,
-    restore,
-    save_best,
-    save_last,
-    set_lr,
     start_run,
-    step_lr,
 )
 from sharp_ref.training.augment import PoseAugmentation
 from sharp_ref.training.datasets import PoseFrames
+from sharp_ref.training.loop import BatchResult, BestBy, run_epochs
 from sharp_ref.training.losses import SharpPoseLoss
 
 TRUNK_STRIDE = 32
@@ -233,74 +225,21 @@ def train_pose(cfg: PoseTrainConfig) -> dict:
     else:
         raise TrainingError(f"unknown optimizer {cfg.optimizer!r}; choose sgd or adamw")
     use_amp = cfg.amp and device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     loss_fn = SharpPoseLoss(cfg.hand_selection)
-    start, best, stale = 0, float("inf"), 0
-    state = load_last(out) if cfg.resume else None
-    if state is not None:
-        restore(state, model, optimizer)
-        start, best, stale = int(state["epoch"]) + 1, float(state["best"]), int(state.get("stale", 0))
-    log = MetricsLog(out / METRICS_NAME, truncate_after_epoch=start - 1 if state is not None else None)
-    val_loader = DataLoader(val_set, cfg.batch_size, shuffle=False, num_workers=cfg.workers)
-    summary: dict = {"epochs_run": 0, "best_val_mpjpe": best}
-    for epoch in range(start, cfg.epochs):
-        t0 = time.monotonic()
-        lr = step_lr(cfg.lr, epoch, cfg.milestones, cfg.gamma)
-        set_lr(optimizer, lr)
-        train_set.set_epoch(epoch)
-        shuffle = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
-        loader = DataLoader(train_set, cfg.batch_size, shuffle=True, generator=shuffle, num_workers=cfg.workers)
-        train_mode(model, cfg.freeze_backbone)
-        sums = {"total": 0.0, "handedness": 0.0, "heatmap": 0.0, "z_m": 0.0}
-        seen = 0
-        bar = progress(len(train_set), cfg.show_progress)
-        for batch in loader:
-            with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
-                heatmaps, left, right, z = model(batch["image"].to(device))
-            parts = loss_fn(heatmaps.float(), left.float(), right.float(), z.float(),
-                            batch["heatmaps"].to(device), batch["present"].to(device), batch["z"].to(device))
-            if not torch.isfinite(parts.total):
-                raise TrainingError(f"epoch {epoch}: the loss is not finite ({float(parts.total)}); lower the lr")
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(parts.total).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            n = batch["image"].shape[0]
-            for k, v in parts.as_floats().items():
-                sums[k] += v * n
-            seen += n
-            bar.update(seen)
-        bar.close()
-        record = {"epoch": epoch, "lr": lr, **{f"train_{k}": v / max(1, seen) for k, v in sums.items()}}
-        record.update(validate(model, val_loader, device, loss_fn))
-        improved = math.isfinite(record["val_mpjpe"]) and record["val_mpjpe"] <= best
-        if improved:
-            best, stale = record["val_mpjpe"], 0
-            save_best(model, out)
-        else:
-            stale += 1
-        record.update(best_val_mpjpe=best, improved=improved, seconds=round(time.monotonic() - t0, 2))
-        save_last(out, model, optimizer, epoch, best, {"stale": stale, "config": _plain(cfg)})
-        log.write(record)
-        summary = {**record, "epochs_run": summary["epochs_run"] + 1}
-        if cfg.show_progress:
-            import sys
-            print(f"epoch {epoch + 1}/{cfg.epochs} loss {record['train_total']:.4f} "
-                  f"val MPJPE {record['val_mpjpe']:.1f} mm (best {best:.1f})", file=sys.stderr)
-        if cfg.early_stopping is not None and stale > cfg.early_stopping:
-            break
-    return summary
 
+    def step(batch: dict) -> BatchResult:
+        with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
+            heatmaps, left, right, z = model(batch["image"].to(device))
+        parts = loss_fn(heatmaps.float(), left.float(), right.float(), z.float(),
+                        batch["heatmaps"].to(device), batch["present"].to(device), batch["z"].to(device))
+        n = batch["image"].shape[0]
+        return BatchResult(parts.total, n, {k: v * n for k, v in parts.as_floats().items()})
 
-def _plain(cfg) -> dict:
-    """The config as JSON-able primitives (paths as strings), safe inside a weights_only file."""
-    out = {}
-    for k, v in asdict(cfg).items():
-        if isinstance(v, Path):
-            v = str(v)
-        elif isinstance(v, tuple):
-            v = list(v)
-        if v is None or isinstance(v, (str, int, float, bool, list)):
-            out[k] = v
-    return out
+    def describe(record: dict) -> str:
+        return (f"epoch {record['epoch'] + 1}/{cfg.epochs} loss {record['train_total']:.4f} "
+                f"val MPJPE {record['val_mpjpe']:.1f} mm (best {record['best_val_mpjpe']:.1f})")
 
+    return run_epochs(cfg, out, model, optimizer, train_set, val_set, step,
+                      lambda loader: validate(model, loader, device, loss_fn), BestBy("val_mpjpe", lower_is_better=True),
+                      train_mode=lambda: train_mode(model, cfg.freeze_backbone),
+                      scaler=torch.amp.GradScaler("cuda", enabled=use_amp), describe=describe)
