@@ -23,6 +23,7 @@ from torch import nn
 
 from runtime.core.facts import DEPTH_ANYTHING_MEAN, DEPTH_ANYTHING_STD
 from sharp_ref.attention import multi_head_attention
+from sharp_ref.dpt_neck import ResidualConvUnit
 
 # Architecture values of the Depth-Anything-V2-Small-hf config (see the project's depth_anything notes).
 PATCH = 14
@@ -215,18 +216,6 @@ class ReassembleStage(nn.Module):
         return [layer(m) for layer, m in zip(self.layers, maps)]
 
 
-class ResidualConvUnit(nn.Module):
-    """x + conv2(ReLU(conv1(ReLU(x)))) with biased 3x3 convs (pre-activation, no BN)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.convolution1 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
-        self.convolution2 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.convolution2(F.relu(self.convolution1(F.relu(x))))
-
-
 class FusionLayer(nn.Module):
     """1x1(resize(RCU2(x + RCU1(skip)))): bilinear align_corners=True to the next map's size, or 2x for
     the last layer. The deepest layer has no skip and never uses its RCU1 (still in the checkpoint)."""
@@ -234,8 +223,8 @@ class FusionLayer(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.projection = nn.Conv2d(FUSION, FUSION, 1)
-        self.residual_layer1 = ResidualConvUnit()
-        self.residual_layer2 = ResidualConvUnit()
+        self.residual_layer1 = ResidualConvUnit(FUSION)
+        self.residual_layer2 = ResidualConvUnit(FUSION)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None, size: tuple[int, int] | None) -> torch.Tensor:
         if skip is not None:

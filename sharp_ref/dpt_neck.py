@@ -57,12 +57,15 @@ class ReassembleStage(nn.Module):
 
 
 class ResidualConvUnit(nn.Module):
-    """x + conv2(ReLU(conv1(ReLU(x)))) with biased 3x3 convs (HF DPTPreActResidualLayer, no BN)."""
+    """x + conv2(ReLU(conv1(ReLU(x)))) with biased 3x3 convs (HF DPTPreActResidualLayer, no BN).
 
-    def __init__(self) -> None:
+    Depth Anything's head is a DPT head too and uses this unit at its own width.
+    """
+
+    def __init__(self, channels: int) -> None:
         super().__init__()
-        self.convolution1 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
-        self.convolution2 = nn.Conv2d(FUSION, FUSION, 3, padding=1)
+        self.convolution1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.convolution2 = nn.Conv2d(channels, channels, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.convolution2(F.relu(self.convolution1(F.relu(x))))
@@ -78,8 +81,8 @@ class FusionLayer(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.projection = nn.Conv2d(FUSION, FUSION, 1)
-        self.residual_layer1 = ResidualConvUnit()
-        self.residual_layer2 = ResidualConvUnit()
+        self.residual_layer1 = ResidualConvUnit(FUSION)
+        self.residual_layer2 = ResidualConvUnit(FUSION)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
         if skip is not None:
