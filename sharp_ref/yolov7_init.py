@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from runtime.core.facts import LETTERBOX_PAD_VALUE
 from sharp_ref.yolov7_blocks import Conv, RepConv
 
 if TYPE_CHECKING:
@@ -30,7 +31,7 @@ def calibration_images(size: int, seed: int = 0) -> torch.Tensor:
         smooth += F.interpolate(torch.rand(1, 3, n, n, generator=g), size=(size, size), mode="bilinear",
                                 align_corners=False)
     smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
-    grey = torch.full((1, 3, size, size), 114 / 255)
+    grey = torch.full((1, 3, size, size), LETTERBOX_PAD_VALUE / 255)
     edges = torch.zeros(1, 3, size, size)
     edges[..., : size // 3, :] = 1.0
     edges[..., :, size // 2 :] = 0.6

@@ -29,7 +29,7 @@ from sharp_ref.training import (
     start_run,
 )
 from sharp_ref.training.augment import PoseAugmentation
-from sharp_ref.training.datasets import PoseFrames
+from sharp_ref.training.datasets import TRAIN_THRESHOLDS, PoseFrames
 from sharp_ref.training.loop import BatchResult, BestBy, run_epochs
 from sharp_ref.training.losses import SharpPoseLoss
 
@@ -210,8 +210,8 @@ def train_pose(cfg: PoseTrainConfig) -> dict:
     train_set = PoseFrames(cfg.data, pose_split(cfg, "train", cfg.max_train), train=cfg.augment, mask=cfg.mask,
                            input_size=cfg.input_size, augmentation=aug, seed=cfg.seed,
                            cache_images=cfg.cache_images)
-    if not cfg.augment:  # still draw the training thresholds {0, 120}
-        train_set.thresholds = (0, 120)
+    if not cfg.augment:  # still draw the training thresholds (unmasked and the default)
+        train_set.thresholds = TRAIN_THRESHOLDS
     val_set = PoseFrames(cfg.data, pose_split(cfg, "val", cfg.max_val), train=False, mask=cfg.mask,
                          input_size=cfg.input_size, seed=cfg.seed, cache_images=cfg.cache_images)
     model = build_pose_model(cfg.input_size, cfg.init_weights, cfg.backbone_weights, cfg.trunk).to(device)
