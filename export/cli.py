@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DPT_HYBRID
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND
 from runtime.stages import ALL_STAGES, DEPTH_BACKENDS, STAGES, WEIGHTS_FLAGS, resolve
 
 
@@ -119,12 +119,9 @@ def check_depth_options(args: argparse.Namespace, names: list[str]) -> None:
     from export.depth import depth_backend
 
     try:
-        backend, _ = depth_backend(args)
+        depth_backend(args)
     except ValueError as e:
         raise SystemExit(f"sharp-export: error: {e}") from None
-    if "frame" in names and backend != DPT_HYBRID:
-        raise SystemExit(f"sharp-export: error: --frame (the fused graph) is built with {DPT_HYBRID} only; "
-                         f"export {backend} as depth.onnx without --frame")
 
 
 def variant_plan(args: argparse.Namespace, names: list[str]):

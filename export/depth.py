@@ -15,9 +15,9 @@ import copy
 
 import torch
 
-from export.stage import ExportStage, float64_twin
+from export.stage import DepthNetworks, ExportStage, float64_twin
 from runtime.core.contract import DEPTH
-from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_INPUT_SIZE, depth_facts
+from runtime.core.facts import DEFAULT_DEPTH_BACKEND, DEPTH_INPUT_SIZE, DPT_HYBRID, depth_facts
 from runtime.stages import DEPTH_BACKENDS, resolve
 from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid, fold_weight_standardisation
 
@@ -26,10 +26,10 @@ TRACE_BATCH = 1
 CHECK_BATCH = 2  # checked at another batch than traced: proves the batch axis is really dynamic
 
 
-def sample_images(batch: int, seed: int = SAMPLE_SEED) -> torch.Tensor:
-    """Deterministic RGB in [0,1]: smooth gradients plus noise, so every layer sees structure."""
+def sample_images(batch: int, seed: int = SAMPLE_SEED, size: int = DEPTH_INPUT_SIZE) -> torch.Tensor:
+    """Deterministic RGB in [0,1] at size x size: smooth gradients plus noise, so every layer sees structure."""
     g = torch.Generator().manual_seed(seed + batch)
-    n = DEPTH_INPUT_SIZE
+    n = size
     ramp = torch.linspace(0, 1, n)
     base = torch.stack([ramp.view(1, n).expand(n, n), ramp.view(n, 1).expand(n, n), torch.full((n, n), 0.5)])
     noise = torch.rand(batch, 3, n, n, generator=g)
@@ -69,30 +69,40 @@ def build(args: argparse.Namespace) -> list[ExportStage]:
     return resolve(DEPTH_BACKENDS[backend].torch.export)(args, size)
 
 
-def build_dpt(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> list[ExportStage]:
-    """One ExportStage for DPT-Hybrid's depth.onnx; untrained (seeded init) when args.depth_weights is None."""
+def dpt_networks(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> DepthNetworks:
+    """DPT-Hybrid from args.depth_weights (seeded init when None); the traced copy has its weight
+    standardisation folded into plain conv weights, the unfolded reference stays the oracle."""
     weights = getattr(args, "depth_weights", None)
     model, tag = build_dpt_hybrid(weights)
-    reference = DepthStage(model).eval()
     exported = DepthStage(copy.deepcopy(model)).eval()
     folded = fold_weight_standardisation(exported)
-    check = (sample_images(CHECK_BATCH),)
-    oracle = PrecomputedReference(reference, check)
+    return DepthNetworks(
+        reference=DepthStage(model).eval(), exported=exported, weights=tag,
+        source=f"DPT-Hybrid from {weights}" if weights is not None else "deterministic initialisation",
+        facts={
+            **depth_facts(DPT_HYBRID, size),
+            "architecture": "DPT-Hybrid (MiDaS v3.0), Hugging Face Intel/dpt-hybrid-midas layout",
+            "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
+            "weight_standardisation": f"folded into {folded} conv weights before export",
+            "preprocess": "runtime.core.resize.preprocess_depth: PIL-exact BILINEAR squash, RGB / 255",
+        },
+        sample=lambda batch, seed: sample_images(batch, seed, size))
+
+
+def build_dpt(args: argparse.Namespace, size: int = DEPTH_INPUT_SIZE) -> list[ExportStage]:
+    """One ExportStage for DPT-Hybrid's depth.onnx; untrained (seeded init) when args.depth_weights is None."""
+    nets = dpt_networks(args, size)
+    check = (nets.sample(CHECK_BATCH, SAMPLE_SEED),)
     return [
         ExportStage(
             contract=DEPTH,
-            module=exported,
-            example_inputs=(sample_images(TRACE_BATCH),),
+            module=nets.exported,
+            example_inputs=(nets.sample(TRACE_BATCH, SAMPLE_SEED),),
             check_inputs=check,
-            weights=tag,
-            source=f"DPT-Hybrid from {weights}" if weights is not None else "deterministic initialisation",
-            reference=oracle,
-            reference64=float64_twin(reference),
-            extra_facts={
-                "architecture": "DPT-Hybrid (MiDaS v3.0), Hugging Face Intel/dpt-hybrid-midas layout",
-                "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
-                "weight_standardisation": f"folded into {folded} conv weights before export",
-                "preprocess": "runtime.core.resize.preprocess_depth: PIL-exact BILINEAR squash, RGB / 255",
-            },
+            weights=nets.weights,
+            source=nets.source,
+            reference=PrecomputedReference(nets.reference, check),
+            reference64=float64_twin(nets.reference),
+            extra_facts=nets.facts,
         )
     ]

@@ -17,7 +17,8 @@ import copy
 
 import torch
 
-from export.stage import ExportStage
+from export.depth import SAMPLE_SEED, sample_images
+from export.stage import DepthNetworks, ExportStage
 from runtime.core.contract import depth_contract
 from runtime.core.facts import DEFAULT_THRESHOLD_U8, DEPTH_ANYTHING_V2_SMALL, depth_facts
 from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything_v2, fix_input_size
@@ -25,15 +26,6 @@ from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything
 TRACE_BATCH = 1
 CHECK_BATCH = 2  # checked at another batch than traced: proves the batch axis is really dynamic
 CONTRACT_DOC = "Depth Anything V2 Small relative inverse depth; the graph applies ImageNet (x - mean) / std."
-
-
-def sample_images(batch: int, size: int, seed: int = 0) -> torch.Tensor:
-    """Deterministic RGB in [0,1] at size x size: smooth gradients plus noise, so every layer sees structure."""
-    g = torch.Generator().manual_seed(seed + batch)
-    ramp = torch.linspace(0, 1, size)
-    base = torch.stack([ramp.view(1, size).expand(size, size), ramp.view(size, 1).expand(size, size),
-                        torch.full((size, size), 0.5)])
-    return (0.5 * base + 0.5 * torch.rand(batch, 3, size, size, generator=g)).clamp(0, 1)
 
 
 class Float64Reference:
@@ -60,34 +52,47 @@ class Float64Reference:
         return self.fp64
 
 
-def build(args: argparse.Namespace, size: int) -> list[ExportStage]:
-    """One ExportStage for depth.onnx at size x size; untrained (seeded init) when args.depth_weights is None."""
+def networks(args: argparse.Namespace, size: int) -> DepthNetworks:
+    """Depth Anything V2 Small from args.depth_weights (seeded init when None); the traced copy holds the
+    position embeddings resized for `size`, the reference interpolates them as the upstream model does."""
     weights = getattr(args, "depth_weights", None)
     model, tag = build_depth_anything_v2(weights)
     exported = DepthAnythingStage(copy.deepcopy(model)).eval()
     fix_input_size(exported.model, size)
-    check = (sample_images(CHECK_BATCH, size),)
-    oracle = Float64Reference(DepthAnythingStage(model).eval(), check)
+    return DepthNetworks(
+        reference=DepthAnythingStage(model).eval(), exported=exported, weights=tag,
+        source=f"Depth Anything V2 Small from {weights}" if weights is not None else "deterministic initialisation",
+        facts={
+            **depth_facts(DEPTH_ANYTHING_V2_SMALL, size),
+            "architecture": "Depth Anything V2 Small (DINOv2-S/14 + DPT head), Hugging Face "
+                            "depth-anything/Depth-Anything-V2-Small-hf layout",
+            "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
+            "position_embeddings": f"resized bicubically from 37x37 to {size // 14}x{size // 14} before export",
+            "threshold_note": f"default_threshold {DEFAULT_THRESHOLD_U8}/255 was tuned for DPT-Hybrid; "
+                              "re-tune it for this backend",
+        },
+        sample=lambda batch, seed: sample_images(batch, seed, size))
+
+
+def build(args: argparse.Namespace, size: int) -> list[ExportStage]:
+    """One ExportStage for depth.onnx at size x size; untrained (seeded init) when args.depth_weights is None."""
+    nets = networks(args, size)
+    check = (nets.sample(CHECK_BATCH, SAMPLE_SEED),)
+    oracle = Float64Reference(nets.reference, check)
     return [
         ExportStage(
             contract=depth_contract(size, CONTRACT_DOC),
-            module=exported,
-            example_inputs=(sample_images(TRACE_BATCH, size),),
+            module=nets.exported,
+            example_inputs=(nets.sample(TRACE_BATCH, SAMPLE_SEED),),
             check_inputs=check,
-            weights=tag,
-            source=f"Depth Anything V2 Small from {weights}" if weights is not None else "deterministic initialisation",
+            weights=nets.weights,
+            source=nets.source,
             reference=oracle,
             reference64=oracle.float64,
             extra_facts={
-                **depth_facts(DEPTH_ANYTHING_V2_SMALL, size),
-                "architecture": "Depth Anything V2 Small (DINOv2-S/14 + DPT head), Hugging Face "
-                                "depth-anything/Depth-Anything-V2-Small-hf layout",
-                "output": "relative inverse depth: larger = nearer, affine-invariant, not metric",
-                "position_embeddings": f"resized bicubically from 37x37 to {size // 14}x{size // 14} before export",
+                **nets.facts,
                 "parity_oracle": {"reference": "float64 torch", "torch_fp32_max_abs_diff": oracle.torch_noise,
                                   "map_range": oracle.map_range},
-                "threshold_note": f"default_threshold {DEFAULT_THRESHOLD_U8}/255 was tuned for DPT-Hybrid; "
-                                  "re-tune it for this backend",
             },
         )
     ]

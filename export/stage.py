@@ -47,6 +47,21 @@ class ExportStage:
         return self.filename or f"{self.contract.stage}.onnx"
 
 
+@dataclass
+class DepthNetworks:
+    """One depth backend's torch side for an export at one size (`runtime.stages.DEPTH_BACKENDS[...].networks`):
+    the reference stage (the oracle), the stage as traced (folded or size-fixed for export), its weights tag
+    and source, its facts at this size, and deterministic sample images. depth.onnx and the fused frame.onnx
+    are both built from it, so a new backend serves both."""
+
+    reference: nn.Module
+    exported: nn.Module
+    weights: str
+    source: str
+    facts: dict
+    sample: Callable[[int, int], torch.Tensor]  # (batch, seed) -> RGB in [0,1] at the backend's size
+
+
 def float64_twin(module: nn.Module) -> Callable[..., tuple[torch.Tensor, ...]]:
     """A float64 copy of `module` that takes the float32 contract inputs (floats cast up, ints kept)."""
     import copy

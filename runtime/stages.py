@@ -80,6 +80,7 @@ class DepthBackend:
     summary: str
     facts: Callable[..., dict]  # (size or None) -> depth facts (input size, normalisation, resize rule)
     torch: TorchParts
+    networks: str  # "module:name" of (args, size) -> export.stage.DepthNetworks, for depth.onnx and frame.onnx
 
 
 def _stage(name: str, summary: str, model: type, inputs: Callable[..., Feeds], **kw) -> Stage:
@@ -126,12 +127,14 @@ DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
                  lambda size=None: F.depth_facts(F.DPT_HYBRID, size),
                  TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
                             read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
-                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt")),
+                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt"),
+                 networks="export.depth:dpt_networks"),
     DepthBackend(F.DEPTH_ANYTHING_V2_SMALL, "Depth Anything V2 Small (DINOv2-S/14 + DPT head); multiples of 14",
                  lambda size=None: F.depth_facts(F.DEPTH_ANYTHING_V2_SMALL, size),
                  TorchParts(build="sharp_ref.depth_anything_v2:build_depth_anything_v2",
                             read_checkpoint="sharp_ref.depth_anything_loading:read_depth_anything_checkpoint",
-                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth_anything:build")),
+                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth_anything:build"),
+                 networks="export.depth_anything:networks"),
 )}
 
 ALL_STAGES: tuple[str, ...] = tuple(name for name, s in STAGES.items() if s.in_all)

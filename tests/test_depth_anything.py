@@ -24,7 +24,7 @@ from torch import nn
 
 from export.cli import main as export_main
 from export.depth import build as build_depth
-from export.depth_anything import sample_images
+from export.depth import sample_images
 from runtime.core.parity import NOISE_FACTOR
 from tests.noise import judge_against_float64
 
@@ -160,7 +160,7 @@ def test_untrained_init_is_deterministic_and_gives_a_spread_map():
     assert tag == "untrained"
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     with torch.no_grad():
-        d = DepthAnythingStage(a)(sample_images(1, EXPORT_SIZE))
+        d = DepthAnythingStage(a)(sample_images(1, size=EXPORT_SIZE))
     assert float(d.min()) >= 0.0
     assert 1.0 < float(d.max() - d.min()) < 20.0 and float(d.std()) > 0.2  # measured: 0..3, std 0.55
     assert float((d == 0).float().mean()) < 0.3  # the final ReLU clamps few pixels (measured 8%)
@@ -203,7 +203,7 @@ def test_position_table_stored_at_518_resized_elsewhere_and_fixed_for_export():
     assert emb.position_table((37, 37)) is emb.position_embeddings  # no resampling at the stored size
     table = emb.position_table((9, 9))
     assert table.shape == (1, 82, 384) and torch.equal(table[:, :1], emb.position_embeddings[:, :1])  # CLS kept
-    x = sample_images(1, EXPORT_SIZE)
+    x = sample_images(1, size=EXPORT_SIZE)
     stage = DepthAnythingStage(model)
     with torch.no_grad():
         before = stage(x)
@@ -279,7 +279,7 @@ def test_float64_and_float32_agree(made_up):
     model = DepthAnythingV2()
     model.load_state_dict(made_up)
     stage = DepthAnythingStage(model.eval())
-    x = sample_images(1, EXPORT_SIZE)
+    x = sample_images(1, size=EXPORT_SIZE)
     with torch.no_grad():
         d32 = stage(x).double()
         d64 = stage.double()(x.double())
@@ -432,7 +432,7 @@ def test_cli_reports_a_bad_checkpoint_in_one_line(tmp_path, capsys):
     (["--depth-backend", DEPTH_ANYTHING_V2_SMALL, "--depth-size", "130"], "positive multiple of 14"),
     (["--depth-backend", DEPTH_ANYTHING_V2_SMALL, "--depth-size", "0"], "positive multiple of 14"),
     (["--depth-size", "518"], "DPT-Hybrid takes 384x384 only"),
-    (["--depth-backend", DEPTH_ANYTHING_V2_SMALL, "--frame"], "--frame"),
+    (["--depth-backend", DEPTH_ANYTHING_V2_SMALL, "--depth-size", "130", "--frame"], "positive multiple of 14"),
 ])
 def test_cli_refuses_depth_options_that_do_not_fit(tmp_path, argv, message):
     with pytest.raises(SystemExit) as err:
@@ -478,7 +478,7 @@ def test_exported_depth_is_within_fp32_noise_of_the_float64_reference(da_export,
     model = DepthAnythingV2()
     model.load_state_dict(made_up)
     stage = DepthAnythingStage(model.eval())
-    x = sample_images(2, EXPORT_SIZE, seed=11)  # not the export's own check sample
+    x = sample_images(2, seed=11, size=EXPORT_SIZE)  # not the export's own check sample
     with torch.no_grad():
         d32 = stage(x).numpy().astype(np.float64)
         d64 = stage.double()(x.double()).numpy()
@@ -496,7 +496,7 @@ def test_exported_depth_is_within_fp32_noise_of_the_float64_reference(da_export,
 
 
 def test_exported_batch_axis_is_dynamic(da_export):
-    x = sample_images(3, EXPORT_SIZE, seed=4).numpy()
+    x = sample_images(3, seed=4, size=EXPORT_SIZE).numpy()
     whole = run_onnx(da_export / "depth.onnx", {"image": x})["depth"]
     rows = [run_onnx(da_export / "depth.onnx", {"image": x[i:i + 1]})["depth"][0] for i in range(3)]
     np.testing.assert_allclose(whole, np.stack(rows), atol=1e-5)

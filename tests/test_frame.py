@@ -75,3 +75,47 @@ def test_in_graph_mask_at_default_threshold_equals_pose_stage_on_same_depth(fuse
     assert not judge_against_float64("depth", {"depth": got["depth"]}, {"depth": want_depth},
                                      {"depth": depth64.numpy()})
     assert not judge_against_float64("pose", got, want, want64)
+
+
+def test_fused_graph_holds_depth_anything_and_the_runtime_feeds_it_from_its_facts(tmp_path):
+    """--frame with --depth-backend depth-anything-v2-small: the fused graph's depth image and map are at the
+    backend's size, its facts say so, and sharp-run's FusedFrameModel feeds it (Pillow-bicubic squash from
+    the facts) to the same hands as the torch reference on the same inputs, within fp32 noise."""
+    import numpy as np
+
+    from export.writer import write_manifest
+    from runtime.core import stage_inputs
+    from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL
+    from runtime.models import FusedFrameModel
+    from runtime.session import open_stage, read_manifest
+
+    size = 56
+    args = argparse.Namespace(depth_weights=None, pose_weights=None, backbone_weights=None,
+                              depth_backend=DEPTH_ANYTHING_V2_SMALL, depth_size=size)
+    (stage,) = build(args)
+    result = export_stage(stage, tmp_path)
+    assert all(f["error"] <= f["bound"] for f in result.parity_fields.values())
+    write_manifest(tmp_path, [result])
+    model = onnx.load(str(result.path), load_external_data=False)
+    dims = {v.name: [d.dim_value or d.dim_param for d in v.type.tensor_type.shape.dim]
+            for v in [*model.graph.input, *model.graph.output]}
+    assert dims["image_depth"][1:] == [3, size, size] and dims["depth"][1:] == [size, size]
+    assert [i.name for i in model.graph.input] == [t.name for t in C.frame_contract(size).inputs]
+
+    session = open_stage(tmp_path, "frame", read_manifest(tmp_path), "cpu", 2)
+    assert session.facts["depth"]["backend"] == DEPTH_ANYTHING_V2_SMALL
+    fused = FusedFrameModel(session, threshold=0.0)  # t = 0: nothing masked, so no boundary pixel can flip
+    assert fused.depth_size == (size, size) and fused.depth_resample == "pil_bicubic"
+    frame = np.random.default_rng(5).integers(0, 256, (180, 320, 3), dtype=np.uint8)
+    K = np.array([[300.0, 0, 160], [0, 300, 90], [0, 0, 1]])
+    hands = fused(frame, K)
+    feeds = stage_inputs.frame_inputs(frame, K, 0.0, session.facts)
+    assert feeds["image_depth"].shape == (1, 3, size, size)
+    inputs = tuple(torch.from_numpy(feeds[n]) for n in C.frame_contract(size).input_names)
+    names = [o.name for o in C.frame_contract(size).outputs]
+    with torch.no_grad():
+        want = dict(zip(names, (w.numpy() for w in stage.reference(*inputs))))
+    want64 = dict(zip(names, (w.numpy() for w in float64_twin(stage.reference)(*inputs))))
+    got = {"uv": hands.uv[None], "z": hands.z_mm[None], "xyz": hands.xyz_mm[None]}
+    fields = {k: v for k, v in want.items() if k in got}
+    assert not judge_against_float64("pose", got, fields, {k: want64[k] for k in got})

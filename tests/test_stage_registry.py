@@ -138,6 +138,7 @@ def test_depth_backends_are_a_table_of_their_own():
         assert feeds["image"].shape == (1, 3, h, w)
         for part in ("build", "read_checkpoint", "graph", "export"):
             assert callable(resolve(getattr(backend.torch, part))), (name, part)
+        assert list(inspect.signature(resolve(backend.networks)).parameters) == ["args", "size"]
     assert DEPTH_BACKENDS[F.DEPTH_ANYTHING_V2_SMALL].facts(252)["input_size"] == [252, 252]
 
 

@@ -32,6 +32,9 @@ CONTRACT_VERSION = "1.2"
 # - pose and detector facts add "resample" (runtime.core.facts.RESAMPLE_RULES; both "cv2_linear"), the
 #   resize their input was made with, as depth facts have since 1.1; a file without it is read as before
 #   (its "resize" text, LEGACY_RESAMPLE, else cv2_linear).
+# - frame: the fused graph may hold any depth backend; its depth image and map are at that network's size
+#   (frame_contract(size); names unchanged), which its facts' "depth" entry records with the backend.
+
 
 class RuntimeModelError(Exception):
     """A model folder, file, provider or thread setting the runtime cannot use; the message says which and why."""
@@ -128,18 +131,24 @@ def depth_contract(size: int = DEPTH_INPUT_SIZE,
 
 DEPTH = depth_contract()
 
-FRAME = StageContract(
-    stage="frame",
-    doc="Fused per-frame graph: depth + SHARP mask + pose in one graph.",
-    inputs=(
-        rgb_input("image_depth", DEPTH_INPUT_SIZE, "squashed"),
-        rgb_input("image", POSE_INPUT_SIZE, "resized"),
-        TensorSpec("K", (B, 3, 3)),
-        TensorSpec("image_size", (B, 2)),
-        TensorSpec("threshold", (1,)),
-    ),
-    outputs=POSE.outputs + (TensorSpec("depth", (B, DEPTH_INPUT_SIZE, DEPTH_INPUT_SIZE)),),
-)
+def frame_contract(depth_size: int = DEPTH_INPUT_SIZE) -> StageContract:
+    """The fused per-frame graph; 1.2: its depth image and map are at its depth network's own size (the
+    fused file's depth facts say which backend at which size); 384 for DPT-Hybrid, so every older file fits."""
+    return StageContract(
+        stage="frame",
+        doc="Fused per-frame graph: depth + SHARP mask + pose in one graph.",
+        inputs=(
+            rgb_input("image_depth", depth_size, "squashed"),
+            rgb_input("image", POSE_INPUT_SIZE, "resized"),
+            TensorSpec("K", (B, 3, 3)),
+            TensorSpec("image_size", (B, 2)),
+            TensorSpec("threshold", (1,)),
+        ),
+        outputs=POSE.outputs + (TensorSpec("depth", (B, depth_size, depth_size)),),
+    )
+
+
+FRAME = frame_contract()
 
 DETECTOR = StageContract(
     stage="detector",
