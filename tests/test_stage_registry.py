@@ -155,3 +155,18 @@ def test_sharp_export_takes_its_stages_and_backends_from_the_registry():
     assert list(backend.choices) == list(DEPTH_BACKENDS)
     with pytest.raises(SystemExit, match="unknown stage.*choose from depth, pose, action, detector, frame"):
         selected_stages(argparse.Namespace(all=False, stages="pose,hands", frame=False))
+
+
+def test_the_readme_developer_guide_is_true():
+    """The registry entry the README shows is the real one, and every file its lists name exists."""
+    import re
+
+    from tests.model_fixtures import ROOT
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    guide = readme[readme.index("## Developer guide"):readme.index("## Layout")]
+    (snippet,) = re.findall(r"```python\n(.*?)```", guide, flags=re.S)
+    squash = " ".join
+    assert squash(snippet.split()) in squash((ROOT / "runtime" / "stages.py").read_text(encoding="utf-8").split())
+    named = set(re.findall(r"`((?:runtime|export|sharp_ref|calib)/[\w/]+\.py)`", guide))
+    assert len(named) >= 10 and not [f for f in sorted(named) if not (ROOT / f).is_file()]
