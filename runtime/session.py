@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 from runtime.core import contract as C
 from runtime.core.contract import RuntimeModelError
+from runtime.core.facts import SOFT_ARGMAX
 
 if TYPE_CHECKING:
     from runtime.engines.base import EngineOptions, EngineSession
@@ -151,11 +152,17 @@ class StageSession:
 
     @property
     def judge(self) -> str:
-        """How its canary is judged (runtime.verify.judged_bounds): "drift" for a reduced-precision engine,
-        "engine" for another fp32 engine than the exporter's onnxruntime, else the "recorded" bounds."""
+        """How its canary is judged (runtime.verify.judged_bounds): "drift" for a reduced-precision engine;
+        "engine" for a file older than 1.2's order-robust soft-argmax on an fp32 engine other than the
+        exporter's onnxruntime (its uv/xyz may move with the engine's summation order); else "recorded"."""
         if self.reduced_precision:
             return "drift"
-        return "recorded" if self.engine.get("name", "onnxruntime") == "onnxruntime" else "engine"
+        if self.engine.get("name", "onnxruntime") == "onnxruntime":
+            return "recorded"
+        if self.stage not in ("pose", "frame"):
+            return "recorded"
+        pose = self.facts.get("pose", {}) if self.stage == "frame" else self.facts
+        return "recorded" if pose.get("soft_argmax") == SOFT_ARGMAX else "engine"
 
 
 def session_options(threads: int):

@@ -13,11 +13,14 @@ def soft_argmax(heatmaps: torch.Tensor) -> torch.Tensor:
     """(B,J,h,w) -> (B,J,2) as [x, y] in [0,1): p = h / sum(h); x = sum_j j*p_col[j] / w (no +0.5 offset).
 
     Computed from the row and column marginals (reductions of 128 values, not 16384), which is the
-    same quantity with far less fp32 rounding; ONNX runtimes sum long axes naively.
+    same quantity with far less fp32 rounding. Each marginal is reduced with its axis kept and then
+    squeezed: the Squeeze between the two reductions stops a graph compiler (OpenVINO does) from merging
+    them back into one 16,384-term sum, whose rounding moved uv by ~2e-6 of the frame width (0.002-0.003
+    px at 1280, twice the fp32 parity bound) on conv-made heatmaps; with it every engine stays within it.
     """
     h, w = heatmaps.shape[-2:]
-    col = heatmaps.sum(dim=-2)  # (B,J,w)
-    row = heatmaps.sum(dim=-1)  # (B,J,h)
+    col = heatmaps.sum(dim=-2, keepdim=True).squeeze(-2)  # (B,J,w)
+    row = heatmaps.sum(dim=-1, keepdim=True).squeeze(-1)  # (B,J,h)
     total = col.sum(dim=-1)
     cols = torch.arange(w, dtype=heatmaps.dtype, device=heatmaps.device)
     rows = torch.arange(h, dtype=heatmaps.dtype, device=heatmaps.device)

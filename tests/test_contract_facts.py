@@ -60,5 +60,6 @@ def test_pose_and_detector_facts_name_their_resize_rule():
     for stage in ("pose", "detector"):
         assert stage_facts(stage)["resample"] == "cv2_linear" and "cv2_linear" in RESAMPLE_RULES
     assert stage_facts("frame")["pose"]["resample"] == "cv2_linear"
+    assert stage_facts("pose")["soft_argmax"] == stage_facts("frame")["pose"]["soft_argmax"] == "marginals"
     assert stage_facts("depth")["resample"] == "pil_bilinear"
     assert stage_facts("pose")["resize"] == "bilinear to 512x512 (cv2.INTER_LINEAR)"  # the 1.0 text, unchanged

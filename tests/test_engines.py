@@ -193,10 +193,10 @@ def test_openvino_outputs_equal_onnxruntime_within_fp32_tolerances(ov_pair):
             hx, hy = x["hands"][hand], y["hands"][hand]
             # presence is a softmax of handedness logits (fp32 parity bound ~1e-4 logit), rounded to 1e-6
             assert abs(hx["presence"] - hy["presence"]) <= 1e-4 and hx["present"] == hy["present"]
-            # uv/xyz come from the in-graph soft-argmax, whose 16,384-term sums OpenVINO orders differently
-            # (runtime.core.parity.REDUCTION_FIELDS): measured 0.1 px / 0.09 mm here, far inside the 2 px / 20 mm
-            assert np.abs(np.subtract(hx["uv"], hy["uv"])).max() <= 0.5
-            assert np.abs(np.subtract(hx["xyz_mm"], hy["xyz_mm"])).max() <= 0.5
+            # uv/xyz from the 1.2 soft-argmax (marginals that no engine can merge into one 16,384-term sum):
+            # measured <= 3e-4 px / 2e-4 mm here (frames.jsonl keeps 4 decimals); 0.1 px with the older graph
+            assert np.abs(np.subtract(hx["uv"], hy["uv"])).max() <= 1e-3
+            assert np.abs(np.subtract(hx["xyz_mm"], hy["xyz_mm"])).max() <= 1e-3
         assert (x["object"] is None) == (y["object"] is None)
         if x["object"] is not None:
             objects += 1
@@ -223,13 +223,28 @@ def test_openvino_summary_names_engine_version_device_precision_and_verifies(ov_
     assert e["inference_precision"] == {"depth": "fp32", "pose": "fp32", "action": "fp32", "detector": "fp32"}
     for m in s["models"].values():
         assert m["engine"]["name"] == "openvino" and m["providers"] == ["OpenVINO CPU (f32)"]
-    # --verify auto checks every file on an engine other than the exporter's, by the "engine" rule
+    # --verify auto checks every file on an engine other than the exporter's: a 1.2 file by its recorded
+    # fp32 parity bounds, uv and xyz included
     files = {f["file"]: f for f in s["verification"]["files"]}
     assert set(files) == {"depth.onnx", "pose.onnx", "action.onnx", "detector.onnx"}
     assert all(f["passed"] and f["provider"] == "openvino" for f in files.values())
-    assert files["pose.onnx"]["kind"] == "engine" and files["depth.onnx"]["kind"] == "engine"
-    assert {m["metric"] for m in files["pose.onnx"]["metrics"]} == {"heatmaps", "handedness", "z", "uv_max_px",
-                                                                   "xyz_max_mm"}
+    assert files["pose.onnx"]["kind"] == "parity" and files["depth.onnx"]["kind"] == "parity"
+    assert {m["metric"] for m in files["pose.onnx"]["metrics"]} == {"heatmaps", "handedness", "z", "uv", "xyz"}
+
+
+@needs_openvino
+def test_an_older_pose_file_is_judged_by_the_engine_rule_on_openvino(models, tmp_path):
+    """A pose file without 1.2's order-robust soft-argmax: OpenVINO may merge its reductions, so its uv/xyz
+    are held to the drift bounds there (runtime.core.parity.REDUCTION_FIELDS); onnxruntime keeps the recorded ones."""
+    from runtime.session import open_stage, read_manifest
+    from tests.test_sharp_run import restamp
+
+    folder = copy_models(models, tmp_path / "m", stages=("pose",))
+    restamp(folder, "pose.onnx", "pose", lambda f: f.pop("soft_argmax"), version="1.1")
+    manifest = read_manifest(folder)
+    assert open_stage(folder, "pose", manifest, "openvino", 1).judge == "engine"
+    assert open_stage(folder, "pose", manifest, "cpu", 1).judge == "recorded"
+    assert open_stage(models, "pose", read_manifest(models), "openvino", 1).judge == "recorded"  # a 1.2 file
 
 
 @needs_openvino

@@ -40,6 +40,10 @@ IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 POSE_INPUT_SIZE = 512
 HEATMAP_SIZE = 128
+# 1.2: how the pose graph's soft-argmax reduces a heatmap: by its row and column marginals (128-value sums)
+# with a Squeeze between the two reductions, so no engine can merge them into one 16,384-term sum; uv and
+# xyz then agree within fp32 noise on every engine (a file without the key may not: runtime.verify).
+SOFT_ARGMAX = "marginals"
 # The paper's mask threshold t = 120/255 (tuned for DPT-Hybrid): keep pixels whose depth / per-image max >= t.
 # The authors compare the depth map as uint8 (0..255) with 120; training draws from {0, 120} on that scale.
 DEFAULT_THRESHOLD_U8 = 120
@@ -133,6 +137,7 @@ def stage_facts(stage: str) -> dict:
             "default_threshold": DEFAULT_THRESHOLD,
             "z_unit": "mm",
             "resample": POSE_RESAMPLE,  # 1.2
+            "soft_argmax": SOFT_ARGMAX,  # 1.2
         }
     if stage == "action":
         return {

@@ -59,12 +59,12 @@ DETECTION_FIELDS = (
 )
 
 # Fields the graph makes by summing a whole 128x128 heatmap (soft-argmax), mapped to the drift metric that
-# judges them on an engine other than the exporter's. An n-term fp32 sum may differ by up to (n-1) x 2^-24
-# of its magnitude with the order of the additions, which each engine picks: onnxruntime and torch stay
-# near sqrt(n) ulps, OpenVINO merges the row and column sums into one 16,384-term reduction accumulated in
-# SIMD lanes (measured: 1.5e-4 relative, 0.005-0.09 px in uv against a 0.0016 px parity bound, on inputs
-# whose heatmaps agree within 5e-7). A wrong network still shows in heatmaps, handedness and z, which keep
-# their fp32 parity bounds; uv and xyz are then held to the variant bounds (2 px, 20 mm).
+# judges them on an engine other than the exporter's for pose and frame files older than contract 1.2. Their
+# graphs reduce the row and column marginals back to back, and OpenVINO merges the two reductions into one
+# 16,384-term sum over conv-made (blocked-layout) heatmaps: measured 2e-6 of the frame width, 0.0025 px in uv
+# against a 0.0016 px parity bound, on heatmaps that agree within 4e-6. Since 1.2 a Squeeze between the
+# two reductions prevents the merge (sharp_ref.geometry.soft_argmax; the file says "soft_argmax":
+# "marginals"), OpenVINO's uv is 1.8e-4 px off, and every fp32 engine is held to the parity bounds.
 REDUCTION_FIELDS: dict[str, str] = {"uv": "uv_max_px", "xyz": "xyz_max_mm"}
 
 FIELDS: dict[str, tuple[Field, ...]] = {
