@@ -107,3 +107,33 @@ def test_synthetic_predictions_have_exactly_n_candidates():
         assert p.shape[0] == 1 and p.shape[2] == 13 and len(detection.candidates(p[0])) == n
     with pytest.raises(ValueError, match="unknown layout"):
         synthetic_predictions(10, "spiral")
+
+
+def test_compare_torch_without_torch_is_one_clear_error(tmp_path):
+    """On an edge install (no torch) the runtime's process still times onnxruntime, and the torch process
+    it starts for --compare-torch fails to import torch: one line naming the extra, exit 1, nothing written."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.model_fixtures import ROOT
+
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import importlib.abc, sys\n"
+        "class NoTorch(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'torch':\n"
+        "            raise ModuleNotFoundError(\"No module named 'torch'\", name='torch')\n"
+        "sys.meta_path.insert(0, NoTorch())\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    out = tmp_path / "report.json"
+    proc = subprocess.run([sys.executable, "-m", "runtime.bench", "--models", str(tiny_models().models_dir),
+                           "--stages", "action", "--runs", "1", "--warmup", "0", "--quick-peak", "--nms-candidates",
+                           "0", "--compare-torch", "--out", str(out)], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "sharp-bench: error: torch is not installed (--compare-torch needs the export extra)"]
+    assert not out.exists()
