@@ -40,7 +40,8 @@ class TorchParts:
 
     build: str  # the reference network: (weights path or None, ...) -> (network, weights sha256 or "untrained")
     read_checkpoint: str  # the checkpoint reader of the format(s) the community publishes
-    graph: str  # (facts) -> nn.Module: the stage graph as exported, untrained (sharp-bench --compare-torch)
+    wrapper: str  # the export wrapper: an nn.Module taking the contract's inputs in order, giving its outputs
+    graph: str  # (facts) -> that wrapper around an untrained network (sharp-bench --compare-torch)
     export: str  # (argparse.Namespace) -> list[export.stage.ExportStage]
 
 
@@ -97,18 +98,21 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
            stage_inputs.depth_inputs,
            torch=TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
                             read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
+                            wrapper="sharp_ref.dpt_hybrid:DepthStage",
                             graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build"),
            weights_flags=("depth_weights",)),
     _stage("pose", "EffHandEgoNet3D with SHARP masking, soft-argmax and pinhole lifting", PoseModel,
            stage_inputs.pose_inputs,
            torch=TorchParts(build="sharp_ref.effhandegonet3d:build_effhandegonet3d",
                             read_checkpoint="sharp_ref.checkpoints:read_state_dict",
+                            wrapper="sharp_ref.stages:PoseStage",
                             graph="sharp_ref.bench_torch:pose_graph", export="export.pose:build"),
            weights_flags=("pose_weights", "backbone_weights")),
     _stage("action", "Hand3DActionTransformer over a clip of frame vectors", ActionModel,
            stage_inputs.action_inputs,
            torch=TorchParts(build="sharp_ref.action_transformer:build_action_transformer",
                             read_checkpoint="sharp_ref.checkpoints:read_state_dict",
+                            wrapper="sharp_ref.stages:ActionStage",
                             graph="sharp_ref.bench_torch:action_graph", export="export.action:build"),
            weights_flags=("action_weights",),
            canary_samples=4),  # a few clips: the action verdict includes argmax agreement
@@ -116,12 +120,14 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
            stage_inputs.detector_inputs,
            torch=TorchParts(build="sharp_ref.yolov7:build_yolov7",
                             read_checkpoint="sharp_ref.yolov7_loading:read_detector_checkpoint",
+                            wrapper="sharp_ref.yolov7:YOLOv7",  # the deploy model: images -> predictions
                             graph="sharp_ref.bench_torch:detector_graph", export="export.detector:build"),
            weights_flags=("detector_weights",), extra_files=("detector_nms.onnx",)),
     _stage("frame", "depth + mask + pose fused in one graph (sharp-export --frame), any depth backend",
            FusedFrameModel, stage_inputs.frame_inputs,
            torch=TorchParts(build="sharp_ref.effhandegonet3d:build_effhandegonet3d",
                             read_checkpoint="sharp_ref.checkpoints:read_state_dict",
+                            wrapper="sharp_ref.stages:FrameStage",
                             graph="sharp_ref.bench_torch:frame_graph", export="export.frame:build"),
            weights_of=("depth", "pose"), in_all=False),
 )}
@@ -131,12 +137,14 @@ DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
                  lambda size=None: F.depth_facts(F.DPT_HYBRID, size),
                  TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
                             read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
+                            wrapper="sharp_ref.dpt_hybrid:DepthStage",
                             graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt"),
                  networks="export.depth:dpt_networks"),
     DepthBackend(F.DEPTH_ANYTHING_V2_SMALL, "Depth Anything V2 Small (DINOv2-S/14 + DPT head); multiples of 14",
                  lambda size=None: F.depth_facts(F.DEPTH_ANYTHING_V2_SMALL, size),
                  TorchParts(build="sharp_ref.depth_anything_v2:build_depth_anything_v2",
                             read_checkpoint="sharp_ref.depth_anything_loading:read_depth_anything_checkpoint",
+                            wrapper="sharp_ref.depth_anything_v2:DepthAnythingStage",
                             graph="sharp_ref.bench_torch:depth_graph", export="export.depth_anything:build"),
                  networks="export.depth_anything:networks"),
 )}

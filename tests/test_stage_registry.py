@@ -107,8 +107,13 @@ def test_every_entry_has_every_part(name):
 def test_every_torch_side_path_resolves(name):
     """Import paths are strings (the runtime never imports torch); each must name a callable that exists."""
     entry = STAGES[name]
-    for part in ("build", "read_checkpoint", "graph", "export"):
+    import torch
+
+    for part in ("build", "read_checkpoint", "wrapper", "graph", "export"):
         assert callable(resolve(getattr(entry.torch, part))), part
+    wrapper = resolve(entry.torch.wrapper)
+    assert issubclass(wrapper, torch.nn.Module)
+    assert isinstance(resolve(entry.torch.graph)(entry.facts()), wrapper)  # the graph bench times is that wrapper
     feeds = resolve(entry.calibration)
     assert list(inspect.signature(feeds).parameters) == ["plan", "facts", "input_names"]
 
@@ -136,7 +141,7 @@ def test_depth_backends_are_a_table_of_their_own():
         h, w = facts["input_size"]
         feeds = STAGES["depth"].inputs(frame(), facts)
         assert feeds["image"].shape == (1, 3, h, w)
-        for part in ("build", "read_checkpoint", "graph", "export"):
+        for part in ("build", "read_checkpoint", "wrapper", "graph", "export"):
             assert callable(resolve(getattr(backend.torch, part))), (name, part)
         assert list(inspect.signature(resolve(backend.networks)).parameters) == ["args", "size"]
     assert DEPTH_BACKENDS[F.DEPTH_ANYTHING_V2_SMALL].facts(252)["input_size"] == [252, 252]
