@@ -32,14 +32,11 @@ ORDER = ("depth", "pose", "action", "detector")
 
 
 def fp32_graph(stage: str):
-    import importlib
-
-    from export.cli import STAGE_BUILDERS
     from export.writer import simplify, trace
+    from runtime.stages import STAGES, resolve
 
-    module, fn = STAGE_BUILDERS[stage].split(":")
     ns = argparse.Namespace(detector_variant="yolov7-tiny")
-    (built,) = [s for s in getattr(importlib.import_module(module), fn)(ns) if s.file_name == f"{stage}.onnx"]
+    (built,) = [s for s in resolve(STAGES[stage].torch.export)(ns) if s.file_name == f"{stage}.onnx"]
     return simplify(trace(built), built.contract)[0]
 
 

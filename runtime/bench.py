@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -117,10 +118,13 @@ def compare_torch(stage: str, facts: dict, feeds: dict[str, np.ndarray], threads
                "--min-seconds", str(min_seconds)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        if "ModuleNotFoundError" in last:
-            raise TorchMissing(last.split("'")[1] if "'" in last else "torch")
-        raise RuntimeModelError(f"--compare-torch: the torch reference of {stage} failed: {last}")
+        lines = [x for x in proc.stderr.splitlines() if x.strip()]
+        last = lines[-1].strip() if lines else f"no output, exit status {proc.returncode}"
+        missing = re.fullmatch(r"ModuleNotFoundError: No module named '([\w.]+)'", last)
+        if missing and missing.group(1).split(".")[0] in ("torch", "torchvision", "onnx", "onnxsim"):
+            raise TorchMissing(missing.group(1))
+        raise RuntimeModelError(f"--compare-torch: the torch reference of {stage} failed "
+                                f"(exit status {proc.returncode}): {last}")
     times = json.loads(proc.stdout.strip().splitlines()[-1])["times_ms"]
     return summarise(times, next(iter(feeds.values())).shape[0])
 
@@ -344,7 +348,7 @@ def bench(args: argparse.Namespace) -> int:
     check_engine_args(args)
     try:
         report = run_bench(args)
-    except ModuleNotFoundError as e:
+    except TorchMissing as e:
         raise UsageError(f"{e.name} is not installed (--compare-torch needs the export extra)") from None
     text = json.dumps(report, indent=2) + "\n"
     if args.out:

@@ -1,18 +1,20 @@
 """The stage registry: one entry per stage, holding or pointing to everything about it.
 
-`sharp-export`, the variants code, `sharp-bench`, `sharp-check` and the pipelines iterate over `STAGES`
-instead of naming stages, and a test checks that every entry has every part. The torch side (reference
-network, checkpoint reader, the traced stage graph, the exporter) is named by import path, "module:name",
-so that this module, like all of `runtime/`, never imports torch; `resolve` turns a path into the
-object, and only the torch side (the exporter, `sharp_ref`) calls it: `tests/test_layers.py` proves the
-runtime never imports torch, and `tests/test_stage_registry.py` resolves every path.
-Depth networks are a second table, `DEPTH_BACKENDS`: the depth stage
-takes whichever backend its file's facts name.
+`sharp-export` (stage choices, builders, file names, weights flags), `--weights auto`, the variants code
+(calibration feeds, drift metrics and bounds, canary size), `sharp-bench` and its torch comparison iterate
+over `STAGES` instead of naming stages; the runtime's pipeline composes the stages' classes by role. A test
+checks that every entry has every part. The torch side (reference network, checkpoint reader, export
+wrapper, the exporter) is named by import path, "module:name", so that this module, like all of
+`runtime/`, never imports torch; `resolve` turns a path into the object, and only the torch side (the
+exporter, `sharp_ref`) calls it. `tests/test_layers.py` proves the runtime never imports torch, and
+`tests/test_stage_registry.py` resolves every path. Depth networks are a second table, `DEPTH_BACKENDS`:
+the depth stage takes whichever backend its file's facts name.
 
 A new stage touches: `runtime/core/facts.py` (its facts), `runtime/core/contract.py` (its I/O),
 `runtime/core/parity.py` and `runtime/core/drift.py` (its parity fields, drift metrics and bounds),
-`runtime/core/stage_inputs.py` (its inputs from a frame), its runtime class (`runtime/models.py`), its
-reference network (`sharp_ref/`), its export module (`export/<stage>.py`), and one entry here.
+`runtime/core/stage_inputs.py` (its inputs from a frame), its runtime class (`runtime/models.py`), one
+function each in `runtime/bench_feeds.py` and `export/variant_feeds.py`, its reference network
+(`sharp_ref/`), its export module (`export/<stage>.py`), and one entry here.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class Stage:
     contract: C.StageContract  # its default-size contract; a depth file's own size: C.depth_contract(size)
     facts: Callable[[], dict]  # the facts the exporter writes into the file (runtime reads them back)
     model: type  # the runtime class: session + pre/post-processing (runtime.models)
-    inputs: Callable[..., Feeds]  # the one function that builds its graph inputs from a frame
+    inputs: Callable  # the one function that builds its graph inputs from a frame (detector: and its letterbox)
     parity_fields: tuple[P.Field, ...]  # ONNX vs float64 per output field, bounds from fp32 noise
     drift_metrics: Callable[..., dict]  # what a variant (or another engine) changes, in user-facing numbers
     drift_bounds: tuple[D.Bound, ...]

@@ -166,7 +166,8 @@ def judged_bounds(stage: str, kind: str, bounds: tuple[D.Bound, ...], judge: str
     against the canary's fp32 reference outputs. "engine": another fp32 engine (OpenVINO f32) on a pose or
     frame file older than contract 1.2: the recorded parity bounds, except for the fields its whole-heatmap
     reduction makes (runtime.core.parity.REDUCTION_FIELDS), which are judged by their drift bounds (see
-    there); a 1.2 file is "recorded" on every fp32 engine (runtime.session.StageSession.judge).
+    there); a file whose pose facts say "soft_argmax": "marginals" (1.2) is "recorded" on every fp32 engine
+    (runtime.session.StageSession.judge).
     """
     if judge not in JUDGES:
         raise ValueError(f"unknown judge {judge!r}; choose from {', '.join(JUDGES)}")

@@ -17,19 +17,17 @@ import numpy as np
 import torch
 
 from runtime.bench import time_calls
-from runtime.core.facts import DEPTH_ANYTHING_V2_SMALL, DPT_HYBRID
+from runtime.core.facts import DPT_HYBRID
 from sharp_ref import stages as S
 
 
 def depth_graph(facts: dict) -> torch.nn.Module:
-    """The depth file's own backend (its 1.1 "backend" fact; DPT-Hybrid for 1.0 files)."""
-    if facts.get("backend", DPT_HYBRID) == DEPTH_ANYTHING_V2_SMALL:
-        from sharp_ref.depth_anything_v2 import DepthAnythingStage, build_depth_anything_v2
+    """The depth file's own backend (its 1.1 "backend" fact; DPT-Hybrid for 1.0 files), by its registry entry."""
+    from runtime.stages import depth_backend, resolve
 
-        return DepthAnythingStage(build_depth_anything_v2()[0]).eval()
-    from sharp_ref.dpt_hybrid import DepthStage, build_dpt_hybrid
-
-    return DepthStage(build_dpt_hybrid()[0]).eval()
+    backend = depth_backend(str(facts.get("backend", DPT_HYBRID)))  # KeyError naming the backends there are
+    network, _ = resolve(backend.torch.build)()
+    return resolve(backend.torch.wrapper)(network).eval()
 
 
 def pose_graph(facts: dict) -> torch.nn.Module:

@@ -35,8 +35,8 @@ CONTRACT_VERSION = "1.2"
 # - frame: the fused graph may hold any depth backend; its depth image and map are at that network's size
 #   (frame_contract(size); names unchanged), which its facts' "depth" entry records with the backend.
 # - pose facts add "soft_argmax": "marginals" (runtime.core.facts.SOFT_ARGMAX): uv comes from 128-value
-#   marginal sums that no engine can merge, so every fp32 engine is held to the recorded parity bounds; an
-#   older pose or frame file is held to the drift bounds for uv/xyz on engines other than onnxruntime.
+#   marginal sums that no engine can merge, so every fp32 engine is held to the recorded parity bounds; a
+#   pose or frame file without the key is held to the drift bounds for uv/xyz on engines other than onnxruntime.
 
 
 class RuntimeModelError(Exception):
