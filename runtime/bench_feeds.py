@@ -12,12 +12,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from runtime.core import contract as C
 from runtime.core import stage_inputs
 from runtime.core.facts import DEFAULT_THRESHOLD, H2O_FRAME_SIZE, H2O_INTRINSICS
 from runtime.core.frame_vector import synthetic_clips
 
 Feeds = dict[str, np.ndarray]
-BATCHED = frozenset({"image", "image_depth", "depth", "K", "image_size", "images", "frames"})  # contract: (batch, ...)
+# Inputs whose first dimension is the contract's batch (the thresholds are (1,) and are not repeated).
+BATCHED = frozenset(t.name for c in (*C.STAGES.values(), C.DETECTOR_NMS) for t in c.inputs if t.shape[0] == C.B)
 
 
 def synthetic_frame(seed: int = 0, size: tuple[int, int] = H2O_FRAME_SIZE) -> np.ndarray:

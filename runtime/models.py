@@ -148,12 +148,12 @@ class DetectorModel:
             raise RuntimeModelError(f"unknown object rule {rule!r}; choose from {', '.join(OBJECT_RULES)}")
         self.detection = detection
         self.stage = stage
+        # checked here, once; the input builder (runtime.core.stage_inputs.detector_inputs) reads the same facts
         w, h = _size_fact(stage, stage.facts, "images")
         if w != h:
             raise RuntimeModelError(f"{stage.path.name}: the detector input must be square, metadata says {w}x{h}")
-        self.size = w
-        self.pad_value = int(_fact(stage, stage.facts, "letterbox_pad_value"))
-        self.resample = resample_rule(stage.facts, stage.path.name)  # 1.2 key; older files: cv2_linear
+        int(_fact(stage, stage.facts, "letterbox_pad_value"))
+        resample_rule(stage.facts, stage.path.name)  # 1.2 key; older files: cv2_linear
         self.conf = float(_fact(stage, stage.facts, "conf_threshold"))
         self.iou = float(_fact(stage, stage.facts, "iou_threshold"))
         if not (0.0 <= self.conf <= 1.0 and 0.0 <= self.iou <= 1.0):

@@ -165,13 +165,6 @@ class StageSession:
         return "recorded" if pose.get("soft_argmax") == SOFT_ARGMAX else "engine"
 
 
-def session_options(threads: int):
-    """onnxruntime's session options (kept here for callers; made in runtime.engines.onnxruntime_engine)."""
-    from runtime.engines.onnxruntime_engine import session_options as make
-
-    return make(threads)
-
-
 def _check_manifest_entry(path: Path, stage: str, entry: dict | None, digest: str) -> dict:
     if entry is None:
         raise RuntimeModelError(f"{path.name} is not listed in {C.MANIFEST_NAME}; re-export the models folder")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -81,9 +81,12 @@ class DepthBackend:
 
     name: str
     summary: str
-    facts: Callable[..., dict]  # (size or None) -> depth facts (input size, normalisation, resize rule)
     torch: TorchParts
     networks: str  # "module:name" of (args, size) -> export.stage.DepthNetworks, for depth.onnx and frame.onnx
+
+    def facts(self, size: int | None = None) -> dict:
+        """Its depth facts at a square input size (its own default when None): runtime.core.facts.depth_facts."""
+        return F.depth_facts(self.name, size)
 
 
 def _stage(name: str, summary: str, model: type, inputs: Callable[..., Feeds], **kw) -> Stage:
@@ -95,13 +98,15 @@ def _stage(name: str, summary: str, model: type, inputs: Callable[..., Feeds], *
 
 
 # Export order: upstream graphs first, so int8 calibration of a stage is fed what the fp32 stage before it makes.
+# DPT-Hybrid's torch side: the depth stage's (whose exporter dispatches on --depth-backend) and its backend's.
+_DPT_HYBRID = TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
+                         read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
+                         wrapper="sharp_ref.dpt_hybrid:DepthStage",
+                         graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt")
+
 STAGES: dict[str, Stage] = {s.name: s for s in (
     _stage("depth", "relative inverse depth (DPT-Hybrid, or another backend of DEPTH_BACKENDS)", DepthModel,
-           stage_inputs.depth_inputs,
-           torch=TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
-                            read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
-                            wrapper="sharp_ref.dpt_hybrid:DepthStage",
-                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build"),
+           stage_inputs.depth_inputs, torch=replace(_DPT_HYBRID, export="export.depth:build"),
            weights_flags=("depth_weights",)),
     _stage("pose", "EffHandEgoNet3D with SHARP masking, soft-argmax and pinhole lifting", PoseModel,
            stage_inputs.pose_inputs,
@@ -135,15 +140,9 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
 )}
 
 DEPTH_BACKENDS: dict[str, DepthBackend] = {b.name: b for b in (
-    DepthBackend(F.DPT_HYBRID, "DPT-Hybrid (MiDaS v3), the paper's; 384x384",
-                 lambda size=None: F.depth_facts(F.DPT_HYBRID, size),
-                 TorchParts(build="sharp_ref.dpt_hybrid:build_dpt_hybrid",
-                            read_checkpoint="sharp_ref.dpt_loading:read_dpt_hybrid_checkpoint",
-                            wrapper="sharp_ref.dpt_hybrid:DepthStage",
-                            graph="sharp_ref.bench_torch:depth_graph", export="export.depth:build_dpt"),
+    DepthBackend(F.DPT_HYBRID, "DPT-Hybrid (MiDaS v3), the paper's; 384x384", _DPT_HYBRID,
                  networks="export.depth:dpt_networks"),
     DepthBackend(F.DEPTH_ANYTHING_V2_SMALL, "Depth Anything V2 Small (DINOv2-S/14 + DPT head); multiples of 14",
-                 lambda size=None: F.depth_facts(F.DEPTH_ANYTHING_V2_SMALL, size),
                  TorchParts(build="sharp_ref.depth_anything_v2:build_depth_anything_v2",
                             read_checkpoint="sharp_ref.depth_anything_loading:read_depth_anything_checkpoint",
                             wrapper="sharp_ref.depth_anything_v2:DepthAnythingStage",
@@ -169,7 +168,8 @@ def stage(name: str) -> Stage:
         raise KeyError(f"unknown stage {name!r}; the stages are {', '.join(STAGES)}") from None
 
 
-def depth_backend(name: str) -> DepthBackend:
+def backend(name: str) -> DepthBackend:
+    """The DEPTH_BACKENDS entry of `name`; KeyError naming the backends there are."""
     try:
         return DEPTH_BACKENDS[name]
     except KeyError:

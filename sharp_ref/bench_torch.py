@@ -23,11 +23,11 @@ from sharp_ref import stages as S
 
 def depth_graph(facts: dict) -> torch.nn.Module:
     """The depth file's own backend (its 1.1 "backend" fact; DPT-Hybrid for 1.0 files), by its registry entry."""
-    from runtime.stages import depth_backend, resolve
+    from runtime.stages import backend, resolve
 
-    backend = depth_backend(str(facts.get("backend", DPT_HYBRID)))  # KeyError naming the backends there are
-    network, _ = resolve(backend.torch.build)()
-    return resolve(backend.torch.wrapper)(network).eval()
+    entry = backend(str(facts.get("backend", DPT_HYBRID)))  # KeyError naming the backends there are
+    network, _ = resolve(entry.torch.build)()
+    return resolve(entry.torch.wrapper)(network).eval()
 
 
 def pose_graph(facts: dict) -> torch.nn.Module:

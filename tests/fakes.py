@@ -69,3 +69,20 @@ def write_torchvision_effnet(path: Path, seed: int = 2) -> Path:
     trunk["classifier.1.bias"] = torch.zeros(1000)
     torch.save(made_up_like(trunk, "efficientnet_v2_s", seed), path)
     return path
+
+
+def write_hf_folder(folder: Path, config: dict, sd: dict[str, torch.Tensor]) -> Path:
+    """A Hugging Face model folder as the hub serves it: config.json + model.safetensors."""
+    from safetensors import torch as safetensors_torch
+
+    (folder / "config.json").write_text(json.dumps(config))
+    safetensors_torch.save_file(sd, str(folder / "model.safetensors"))
+    return folder
+
+
+def state_dicts_equal(model: torch.nn.Module, expected: dict[str, torch.Tensor]) -> None:
+    """`model` holds exactly `expected`: the same keys in the same order, every tensor equal."""
+    sd = model.state_dict()
+    assert list(sd) == list(expected)
+    for key, value in expected.items():
+        assert torch.equal(sd[key], value), key

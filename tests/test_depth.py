@@ -29,6 +29,7 @@ from sharp_ref.dpt_hybrid import DepthStage, DPTHybrid, build_dpt_hybrid, fold_w
 from sharp_ref.dpt_loading import midas_to_hf, read_dpt_hybrid_checkpoint, validate_dpt_hybrid_config
 from sharp_ref.dpt_vit_hybrid import SelfAttention, StdConv2dSame, VitLayer, same_padding, standardise_weight
 from tests.conftest import SHARED, manifest
+from tests.fakes import state_dicts_equal, write_hf_folder
 
 safetensors_torch = pytest.importorskip("safetensors.torch")
 
@@ -135,10 +136,7 @@ def made_up() -> dict[str, torch.Tensor]:
 
 @pytest.fixture(scope="module")
 def hf_folder(tmp_path_factory, made_up) -> Path:
-    folder = tmp_path_factory.mktemp("dpt-hybrid-midas")
-    (folder / "config.json").write_text(json.dumps(HF_CONFIG))
-    safetensors_torch.save_file(made_up, str(folder / "model.safetensors"))
-    return folder
+    return write_hf_folder(tmp_path_factory.mktemp("dpt-hybrid-midas"), HF_CONFIG, made_up)
 
 
 @pytest.fixture(scope="module")
@@ -148,13 +146,6 @@ def depth_export(tmp_path_factory, hf_folder):
     (stage,) = build_depth(argparse.Namespace(depth_weights=hf_folder))
     result = export_stage(stage, out, log=lambda *_: None)
     return result, stage, out
-
-
-def state_dicts_equal(model: nn.Module, expected: dict[str, torch.Tensor]) -> None:
-    sd = model.state_dict()
-    assert list(sd) == list(expected)
-    for key, value in expected.items():
-        assert torch.equal(sd[key], value), key
 
 
 # --- architecture -------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from export.depth import build as build_depth
 from export.depth import sample_images
 from runtime.core.parity import NOISE_FACTOR
 from tests.noise import judge_against_float64
+from tests.pillow_oracle import pillow_horizontal_then_vertical
 
 RANGE_FRACTION = 1e-3  # issue 11: the ONNX map within 1e-3 of the map's range of the torch reference
 from export.writer import run_onnx
@@ -47,6 +48,7 @@ from sharp_ref.depth_anything_v2 import (
     resize_position_grid,
 )
 from tests.conftest import SHARED, manifest
+from tests.fakes import state_dicts_equal, write_hf_folder
 from tests.model_fixtures import SAMPLE_CAM, SAMPLE_VIDEO, copy_models, tiny_models
 
 safetensors_torch = pytest.importorskip("safetensors.torch")
@@ -105,17 +107,7 @@ def made_up() -> dict[str, torch.Tensor]:
 
 @pytest.fixture(scope="module")
 def hf_folder(tmp_path_factory, made_up) -> Path:
-    folder = tmp_path_factory.mktemp("Depth-Anything-V2-Small-hf")
-    (folder / "config.json").write_text(json.dumps(HF_CONFIG))
-    safetensors_torch.save_file(made_up, str(folder / "model.safetensors"))
-    return folder
-
-
-def state_dicts_equal(model: nn.Module, expected: dict[str, torch.Tensor]) -> None:
-    sd = model.state_dict()
-    assert list(sd) == list(expected)
-    for key, value in expected.items():
-        assert torch.equal(sd[key], value), key
+    return write_hf_folder(tmp_path_factory.mktemp("Depth-Anything-V2-Small-hf"), HF_CONFIG, made_up)
 
 
 # --- architecture ---------------------------------------------------------------------------------------
@@ -288,18 +280,6 @@ def test_float64_and_float32_agree(made_up):
 
 
 # --- the backend's resize: Pillow's antialiased BICUBIC, bit for bit -----------------------------------------
-def pillow_bicubic_horizontal_then_vertical(img: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
-    """Pillow's two passes made explicit (every Pillow version computes a one-axis resize alike)."""
-    Image = pytest.importorskip("PIL.Image", reason="Pillow is the test oracle (dev extra)")
-    w, h = size_wh
-    im = Image.fromarray(img)
-    if w != im.width:
-        im = im.resize((w, im.height), Image.BICUBIC)
-    if h != im.height:
-        im = im.resize((w, h), Image.BICUBIC)
-    return np.asarray(im)
-
-
 @pytest.mark.parametrize("in_wh,out_wh", [
     ((1280, 720), (518, 518)), ((1280, 720), (252, 252)), ((640, 480), (364, 364)), ((100, 50), (518, 518)),
     ((1279, 721), (383, 385)), ((518, 518), (518, 518)), ((3000, 20), (7, 30)),
@@ -310,7 +290,7 @@ def test_bicubic_resize_equals_pillow_pixel_for_pixel(in_wh, out_wh):
     rng = np.random.default_rng(in_wh[0] + out_wh[1])
     img = rng.integers(0, 256, (in_wh[1], in_wh[0], 3), dtype=np.uint8)
     img[:, ::7], img[:, 3::7] = 255, 0  # hard edges: the cubic's negative lobes overshoot both ends
-    np.testing.assert_array_equal(resize_bicubic_pil(img, out_wh), pillow_bicubic_horizontal_then_vertical(img, out_wh))
+    np.testing.assert_array_equal(resize_bicubic_pil(img, out_wh), pillow_horizontal_then_vertical(img, out_wh, "BICUBIC"))
 
 
 def test_bicubic_hand_worked_upscale_clips_its_overshoot():

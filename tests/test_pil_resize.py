@@ -15,6 +15,7 @@ import pytest
 import runtime.core.pil_resize as pil_resize
 from runtime.core.pil_resize import axis_weights, resize_bilinear_pil
 from runtime.core.resize import preprocess_depth
+from tests.pillow_oracle import pillow_horizontal_then_vertical
 
 Image = pytest.importorskip("PIL.Image", reason="Pillow is the test oracle (dev extra)")
 
@@ -26,17 +27,6 @@ def random_image(h: int, w: int, seed: int, channels: int | None = 3) -> np.ndar
 
 def pillow_resize(img: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize(size_wh, Image.BILINEAR))
-
-
-def pillow_horizontal_then_vertical(img: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
-    """Pillow's two passes made explicit: each call resamples one axis only."""
-    w, h = size_wh
-    im = Image.fromarray(img)
-    if w != im.width:
-        im = im.resize((w, im.height), Image.BILINEAR)
-    if h != im.height:
-        im = im.resize((w, h), Image.BILINEAR)
-    return np.asarray(im)
 
 
 @pytest.mark.parametrize(

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from runtime.core import detection
 from runtime.core.contract import RuntimeModelError
 from runtime.core.facts import (
     DEFAULT_THRESHOLD,
@@ -26,6 +27,7 @@ from runtime.core.facts import (
     RESAMPLE_RULES,
     stage_facts,
 )
+from runtime.core.nms import float32_threshold
 from runtime.core.resize import preprocess_depth
 
 Feeds = dict[str, np.ndarray]
@@ -116,9 +118,6 @@ def frame_inputs(frame_rgb: np.ndarray, K: np.ndarray, threshold: float = DEFAUL
 def detector_inputs(frame_rgb: np.ndarray, facts: Mapping | None = None, graph_inputs: tuple[str, ...] = ("images",)):
     """detector.onnx `images` (the letterboxed frame, RGB / 255) and the letterbox that maps boxes back;
     the NMS graph's `conf_threshold` / `iou_threshold` too when `graph_inputs` names them."""
-    from runtime.core import detection
-    from runtime.core.nms import float32_threshold
-
     facts = facts or {}
     size = input_size(facts, DETECTOR_INPUT_SIZE)[0]
     image, box = detection.letterbox(frame_rgb, size, int(facts.get("letterbox_pad_value", LETTERBOX_PAD_VALUE)),
