@@ -286,7 +286,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--min-seconds", type=float, default=0.0, help="keep timing each stage at least this long")
+    p.add_argument("--min-seconds", type=float, default=1.0,
+                   help="keep timing each stage at least this long (default 1: hundreds of calls of a sub-ms graph)")
     p.add_argument("--compare-torch", action="store_true", help="also time the torch reference (export extra)")
     p.add_argument("--video", type=Path, help="also time sharp-run end to end on this video")
     p.add_argument("--intrinsics", type=Path, help="cam.json for --video (default: H2O cam4)")

@@ -56,9 +56,11 @@ def engine_summary(sessions: dict[str, StageSession], options: EngineOptions | N
     engines = [sess.engine for sess in sessions.values()]
     first = engines[0] if engines else {}
     caches = {sess.path.name: sess.engine.get("cache") for sess in sessions.values() if sess.engine.get("cache")}
+    shapes = {s: sess.engine["shapes"] for s, sess in sessions.items() if "shapes" in sess.engine}  # OpenVINO
     return {"name": first.get("name"), "version": first.get("version"), "device": first.get("device"),
             "inference_precision": {s: sess.engine.get("inference_precision") for s, sess in sessions.items()},
-            "precision_hint": options.precision_hint if options else None, "cache": caches or None}
+            "precision_hint": options.precision_hint if options else None, "cache": caches or None,
+            "compiled_shapes": shapes or None}
 
 
 def _windows(cfg: RunConfig, scheduler: FixedSegments | SlidingWindows) -> dict:

@@ -26,7 +26,8 @@ def test_hand_encoded_matmul_model_is_valid_and_correct():
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     d = tmp_path_factory.mktemp("bench")
-    rc = main(["--models", str(tiny_models().models_dir), "--runs", "3", "--warmup", "1", "--compare-torch",
+    rc = main(["--models", str(tiny_models().models_dir), "--runs", "3", "--min-seconds", "0", "--warmup", "1",
+               "--compare-torch",
                "--stages", "pose,action", "--quick-peak", "--video", str(SAMPLE_VIDEO), "--intrinsics", str(SAMPLE_CAM),
                "--out", str(d / "report.json"), "--plot", str(d / "report.png")])
     assert rc == 0

@@ -560,7 +560,7 @@ def test_sharp_bench_times_the_depth_anything_file_beside_its_torch_reference(da
     from sharp_ref.bench_torch import depth_graph
 
     report = tmp_path / "report.json"
-    assert bench_main(["--models", str(da_models), "--stages", "depth", "--runs", "1", "--warmup", "0",
+    assert bench_main(["--models", str(da_models), "--stages", "depth", "--runs", "1", "--warmup", "0", "--min-seconds", "0",
                        "--quick-peak", "--compare-torch", "--out", str(report)]) == 0
     (row,) = json.loads(report.read_text())["stages"]
     assert row["depth_backend"] == DEPTH_ANYTHING_V2_SMALL and row["input_size"] == [EXPORT_SIZE, EXPORT_SIZE]

@@ -221,6 +221,8 @@ def test_openvino_summary_names_engine_version_device_precision_and_verifies(ov_
     assert e["name"] == "openvino" and e["version"] == openvino.__version__.split("-")[0]
     assert e["device"] == OV.core().get_property("CPU", "FULL_DEVICE_NAME")
     assert e["inference_precision"] == {"depth": "fp32", "pose": "fp32", "action": "fp32", "detector": "fp32"}
+    assert e["compiled_shapes"] == {"depth": "static batch 1", "pose": "dynamic", "action": "static batch 1",
+                                    "detector": "static batch 1"}
     for m in s["models"].values():
         assert m["engine"]["name"] == "openvino" and m["providers"] == ["OpenVINO CPU (f32)"]
     # --verify auto checks every file on an engine other than the exporter's: a 1.2 file by its recorded
@@ -306,6 +308,41 @@ def test_openvino_io_shapes_read_like_onnxruntime(models):
         assert [o.name for o in a.session.get_outputs()] == [o.name for o in b.session.get_outputs()]
 
 
+@needs_openvino
+def test_batch_one_graphs_compile_static_and_other_batches_switch_to_the_file_as_it_is(models):
+    """Batch-only graphs run a static batch-1 compile; a batch-3 call recompiles the dynamic file once, and both
+    answer like onnxruntime. The pose graph (a depth map of any size) stays dynamic."""
+    assert OV.batch_one_shapes({"frames": ["batch", 20, 135]}) == {"frames": [1, 20, 135]}
+    assert OV.batch_one_shapes({"image": ["batch", 3, 512, 512], "depth": ["batch", 1, "depth_h", "depth_w"]}) is None
+    assert OV.batch_one_shapes({"threshold": [1], "images": ["batch", 3, 640, 640]}) == \
+        {"threshold": [1], "images": [1, 3, 640, 640]}
+    manifest = read_manifest(models)
+    assert open_stage(models, "pose", manifest, "openvino", 1,
+                      options=EngineOptions(cache_dir=None)).engine["shapes"] == "dynamic"
+    ref = open_stage(models, "action", manifest, "cpu", 1).session
+    ov = open_stage(models, "action", manifest, "openvino", 1, options=EngineOptions(cache_dir=None))
+    assert ov.engine["shapes"] == "static batch 1" and ov.session.shapes == "static batch 1"
+    assert [i.shape for i in ov.session.get_inputs()] == [["batch", 20, 135]]  # the file's shapes, as onnxruntime
+    frames = np.random.default_rng(3).standard_normal((3, 20, 135)).astype(np.float32)
+    for batch in (frames[:1], frames, frames[1:2]):
+        want = ref.run(None, {"frames": batch})[0]
+        got = ov.session.run(None, {"frames": batch})[0]
+        assert got.shape == want.shape == (len(batch), 36)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
+    assert ov.session.shapes == ov.engine["shapes"] == "dynamic"  # switched once, at the batch-3 call, and stays
+    with pytest.raises(ValueError, match="float64"):
+        ov.session.run(None, {"frames": frames.astype(np.float64)})
+
+
+@needs_openvino
+def test_a_file_that_cannot_take_its_declared_batch_one_shape_is_compiled_as_it_is(models, monkeypatch):
+    monkeypatch.setattr(OV, "batch_one_shapes", lambda declared: {"frames": [1, 20, 134]})  # not the graph's
+    ov = open_stage(models, "action", read_manifest(models), "openvino", 1, options=EngineOptions(cache_dir=None))
+    assert ov.engine["shapes"] == "dynamic"
+    frames = np.zeros((2, 20, 135), np.float32)
+    assert ov.session.run(None, {"frames": frames})[0].shape == (2, 36)
+
+
 # --- bf16 ---------------------------------------------------------------------------------------------------------
 @needs_openvino
 @needs_bf16
@@ -350,7 +387,7 @@ def test_bench_times_every_stage_under_each_engine_side_by_side(models, tmp_path
 
     labels = "cpu,openvino" + (",openvino-bf16" if runtime.core.cpu.has_bf16() else "")
     rc = bench_main(["--models", str(models), "--providers", labels, "--stages", "pose,action", "--runs", "3",
-                     "--warmup", "1", "--quick-peak", "--out", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")])
+                     "--min-seconds", "0", "--warmup", "1", "--quick-peak", "--out", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")])
     assert rc == 0
     rep = json.loads((tmp_path / "r.json").read_text())
     side = rep["engines"]

@@ -89,26 +89,58 @@ def _io(ports, declared: dict[str, list]) -> list[IOInfo]:
             for p in ports]
 
 
-def _declared_shapes(metadata: dict[str, str]) -> dict[str, list]:
-    """name -> shape from the file's `sharp.io` (symbolic dims by name), for inputs and outputs alike."""
+def _declared_io(metadata: dict[str, str], key: str) -> list[dict]:
+    """The file's `sharp.io` inputs or outputs (symbolic dims by name); [] where it cannot be read."""
     from runtime.core import contract as C
 
     try:
         io = json.loads(metadata.get(C.META_IO, "{}"))
-        return {t["name"]: list(t["shape"]) for key in ("inputs", "outputs") for t in io.get(key, [])}
-    except (ValueError, TypeError, KeyError):
-        return {}
+        return [{"name": t["name"], "shape": list(t["shape"])} for t in io.get(key, [])]
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return []
+
+
+def _declared_shapes(metadata: dict[str, str]) -> dict[str, list]:
+    """name -> shape from the file's `sharp.io`, for inputs and outputs alike."""
+    return {t["name"]: t["shape"] for key in ("inputs", "outputs") for t in _declared_io(metadata, key)}
+
+
+def batch_one_shapes(declared_inputs: dict[str, list]) -> dict[str, list[int]] | None:
+    """Every input at batch 1 where the batch is its only symbolic dim (depth, action, detector, frame), else None.
+
+    OpenVINO runs a static-shape model faster than a dynamic one: the 0.2 ms action graph 10-20% faster
+    (shape inference and kernel selection per call), the big graphs 1-4% (BENCHMARKS.md). The pose graph
+    takes a depth map of any size, so it stays dynamic."""
+    shapes = {}
+    for name, dims in declared_inputs.items():
+        if not dims or any(isinstance(d, str) for d in dims[1:]) or not isinstance(dims[0], (str, int)):
+            return None
+        shapes[name] = [1 if isinstance(dims[0], str) else dims[0], *dims[1:]]
+    return shapes or None
 
 
 class OpenVINOSession:
-    """A compiled model behind onnxruntime's session interface: get_inputs(), get_outputs(), run(names, feeds)."""
+    """A compiled model behind onnxruntime's session interface: get_inputs(), get_outputs(), run(names, feeds).
 
-    def __init__(self, compiled, metadata: dict[str, str]) -> None:
-        declared = _declared_shapes(metadata)
+    A model compiled at batch 1 (`static`) serves batch-1 calls; the first call at another shape compiles the
+    file as it is (dynamic, from the cache where one is) in its place, once, so one compiled copy of the
+    weights is held at a time."""
+
+    def __init__(self, compiled, inputs: list[IOInfo], outputs: list[IOInfo],
+                 static: dict[str, list[int]] | None = None, compile_dynamic=None) -> None:
+        self._inputs, self._outputs = inputs, outputs
+        self._names = {i.name for i in inputs}
+        self._static = static
+        self._compile_dynamic = compile_dynamic
+        self.record: dict | None = None  # the engine record that reports `shapes`; kept true when they change
+        self._use(compiled)
+
+    def _use(self, compiled) -> None:
+        """Run `compiled` from now on; a static model's input tensors keep their memory, so their arrays are held."""
         self.compiled = compiled
-        self._inputs = _io(compiled.inputs, declared)
-        self._outputs = _io(compiled.outputs, declared)
         self._request = compiled.create_infer_request()
+        self._out_index = {o.get_any_name(): k for k, o in enumerate(compiled.outputs)}
+        self._views = {n: self._request.get_tensor(n).data for n in self._static} if self._static else None
 
     def get_inputs(self) -> list[IOInfo]:
         return list(self._inputs)
@@ -116,16 +148,38 @@ class OpenVINOSession:
     def get_outputs(self) -> list[IOInfo]:
         return list(self._outputs)
 
+    @property
+    def shapes(self) -> str:
+        """What the next call runs on: `static batch 1` or `dynamic`."""
+        return "static batch 1" if self._static else "dynamic"
+
     def run(self, output_names: list[str] | None, input_feed: dict, run_options=None) -> list[np.ndarray]:
-        known = {i.name for i in self._inputs}
-        unknown = [k for k in input_feed if k not in known]
-        missing = [k for k in known if k not in input_feed]
-        if unknown or missing:
+        if input_feed.keys() != self._names:
+            unknown = [k for k in input_feed if k not in self._names]
+            missing = [k for k in self._names if k not in input_feed]
             raise ValueError(f"feeds do not match the model's inputs (unknown {unknown}, missing {missing})")
-        # inputs are read in place (the call is synchronous); outputs come back as fresh copies
-        result = self._request.infer({k: np.ascontiguousarray(v) for k, v in input_feed.items()}, share_inputs=True)
+        views = self._views
+        if views is not None and any(np.shape(v) != views[k].shape for k, v in input_feed.items()):
+            self._static = None  # another batch: the file as it is, compiled once, from now on
+            self._use(self._compile_dynamic())
+            views = None
+            if self.record is not None:
+                self.record["shapes"] = self.shapes
+        # copied into the request's own tensors: cheaper per call than infer(dict), which matters on small graphs
+        for name, value in input_feed.items():
+            target = views[name] if views is not None else None
+            if target is None:
+                tensor = self._request.get_tensor(name)
+                value = np.asarray(value)
+                if tuple(tensor.shape) != value.shape:
+                    tensor.shape = value.shape
+                target = tensor.data
+            if np.asarray(value).dtype != target.dtype:
+                raise ValueError(f"input {name!r} is {np.asarray(value).dtype}, the model takes {target.dtype}")
+            target[...] = value
+        self._request.infer()
         names = output_names or [o.name for o in self._outputs]
-        return [result[n] for n in names]
+        return [self._request.get_output_tensor(self._out_index[n]).data.copy() for n in names]
 
 
 def settings(hint: str, threads: int) -> dict[str, object]:
@@ -151,12 +205,56 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
     if folder.path is not None:
         config["CACHE_DIR"] = str(folder.path)
     before = folder.snapshot()
+    declared = _declared_shapes(metadata)
+    static = batch_one_shapes({i["name"]: i["shape"] for i in _declared_io(metadata, "inputs")})
+    reshaped = _batch_one_model(path, static, declared) if static else None
+    if reshaped is not None:
+        model, (inputs, outputs) = reshaped
+        compiled = _compiled(path, model, config, hint)
+        del model, reshaped
+    else:
+        static = None
+        compiled = _compiled(path, str(path), config, hint)
+        inputs, outputs = _io(compiled.inputs, declared), _io(compiled.outputs, declared)
+    after = folder.snapshot()
+    used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
     try:
-        compiled = core().compile_model(str(path), DEVICE, config)
+        loaded = bool(compiled.get_property("LOADED_FROM_CACHE"))
+    except Exception:  # older releases lack the property: judge by the folder alone
+        loaded = None
+    session = OpenVINOSession(compiled, inputs, outputs, static, lambda: _compiled(path, str(path), config, hint))
+    engine = {"name": NAME, "version": version(), "device": core().get_property(DEVICE, "FULL_DEVICE_NAME"),
+              "inference_precision": PRECISION_NAMES[used], "threads": threads, "shapes": session.shapes,
+              "cache": cache_state(folder, before, after, loaded)}
+    session.record = engine
+    return OpenedModel(session=session, metadata=metadata, providers=[f"OpenVINO {DEVICE} ({used})"], engine=engine)
+
+
+def _batch_one_model(path: Path, static: dict[str, list[int]], declared: dict[str, list]):
+    """The file's model reshaped to `static` with its I/O as the file declares it, or None where it cannot be
+    reshaped (its inputs are not what its metadata says): the dynamic compile's I/O then meets the stage
+    contract's check and its message."""
+    model = _compile_step(path, lambda: core().read_model(str(path)))
+    io = _io(model.inputs, declared), _io(model.outputs, declared)
+    try:
+        model.reshape(static)
+    except Exception:
+        return None
+    return model, io
+
+
+def _compile_step(path: Path, step):
+    """Run one OpenVINO call on `path`; its native multi-line errors become one RuntimeModelError line."""
+    try:
+        return step()
     except Exception as e:  # OpenVINO raises RuntimeError with multi-line native messages
         first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
         raise RuntimeModelError(f"{path.name}: OpenVINO cannot compile it for {DEVICE}: {first}") from None
-    after = folder.snapshot()
+
+
+def _compiled(path: Path, source, config: dict, hint: str):
+    """Compile `source` (the file's path, or its model reshaped) and check it runs where and how it was asked."""
+    compiled = _compile_step(path, lambda: core().compile_model(source, DEVICE, config))
     devices = list(compiled.get_property("EXECUTION_DEVICES"))
     used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
     if devices != [DEVICE] or used != hint:
@@ -164,12 +262,4 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
             f"{path.name}: asked OpenVINO for {DEVICE} {hint} but the compiled model runs on "
             f"{', '.join(devices) or 'nothing'} in {used}; refusing to fall back silently"
         )
-    try:
-        loaded = bool(compiled.get_property("LOADED_FROM_CACHE"))
-    except Exception:  # older releases lack the property: judge by the folder alone
-        loaded = None
-    engine = {"name": NAME, "version": version(), "device": core().get_property(DEVICE, "FULL_DEVICE_NAME"),
-              "inference_precision": PRECISION_NAMES[used], "threads": threads,
-              "cache": cache_state(folder, before, after, loaded)}
-    return OpenedModel(session=OpenVINOSession(compiled, metadata), metadata=metadata,
-                       providers=[f"OpenVINO {DEVICE} ({used})"], engine=engine)
+    return compiled
