@@ -5,8 +5,10 @@ openvino`), yet `sharp-run` outputs can differ by more: the keep-mask d / max >=
 whose d / max lies within fp32 noise of t can land on either side. This runs the depth and pose stages on
 both engines frame by frame and separates the two causes:
 
-- depth: largest difference relative to the map's maximum, mask pixels that flip, and how far each
-  flipped pixel's d / max was from t (within the depth noise: a legitimate tie, not an engine error);
+- depth: largest difference relative to the map's maximum; the keep-mask the pose graph builds from each
+  map (`sharp_ref.masking.mask_from_depth`, in float64: bilinear resize to the pose input, the resized
+  map's max, d / max >= t), the pixels that flip, and how far each flipped pixel's d / max was from t (within
+  the depth noise: a tie, not an engine error);
 - pose on the *same* depth map (the engine alone) and on each engine's own map (end to end).
 
 Usage (a models folder from `sharp-export --all`, the `openvino` extra installed):
@@ -21,14 +23,23 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from runtime.core import stage_inputs as SI
 from runtime.core.cpu import cpu_info
-from runtime.core.facts import DEFAULT_THRESHOLD
+from runtime.core.facts import DEFAULT_THRESHOLD, POSE_INPUT_SIZE
 from runtime.core.intrinsics import Intrinsics
 from runtime.engines import EngineOptions
 from runtime.session import open_stage, read_manifest
 from runtime.sources import open_source
+from sharp_ref.masking import mask_from_depth
+
+
+def pose_ratio(depth: np.ndarray) -> np.ndarray:
+    """d / max of the map resized as the pose graph resizes it (float64), the number its mask thresholds."""
+    d = torch.nn.functional.interpolate(torch.from_numpy(depth[None, None]), size=(POSE_INPUT_SIZE,) * 2,
+                                        mode="bilinear", align_corners=False)[0, 0].numpy()
+    return d / d.max()
 
 
 def main() -> None:
@@ -54,9 +65,11 @@ def main() -> None:
         K = cam.scaled_to(rgb.shape[1], rgb.shape[0]).matrix()
         feeds = SI.depth_inputs(rgb, depth[base].facts)
         maps = {e: depth[e].run(feeds)["depth"][0].astype(np.float64) for e in (base, other)}
-        ratio = {e: m / m.max() for e, m in maps.items()}
-        flipped = (ratio[base] >= t) != (ratio[other] >= t)
-        frames, flips, kept = frames + 1, flips + int(flipped.sum()), kept + int((ratio[base] >= t).sum())
+        ratio = {e: pose_ratio(m) for e, m in maps.items()}
+        keep = {e: mask_from_depth(torch.from_numpy(m[None, None]), (POSE_INPUT_SIZE, POSE_INPUT_SIZE),
+                                   torch.tensor([t], dtype=torch.float64))[0, 0].numpy() > 0 for e, m in maps.items()}
+        flipped = keep[base] != keep[other]
+        frames, flips, kept = frames + 1, flips + int(flipped.sum()), kept + int(keep[base].sum())
         worst["depth_rel"] = max(worst["depth_rel"], float(np.abs(maps[other] - maps[base]).max() / maps[base].max()))
         if flipped.any():
             worst["flipped_max_distance_from_threshold"] = max(worst["flipped_max_distance_from_threshold"],

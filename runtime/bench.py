@@ -93,7 +93,8 @@ def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, thre
            "peak_rss_mb": hwm / 1024 if (hwm is not None and reset) else None,
            "precision": stage.metadata.get(C.META_PRECISION, "fp32"), "untrained": stage.untrained,
            "providers": stage.providers,
-           "engine": {k: stage.engine.get(k) for k in ("name", "version", "device", "inference_precision")}}
+           "engine": {k: stage.engine[k] for k in ("name", "version", "device", "inference_precision", "shapes")
+                      if k in stage.engine}}
     if stage_name == "depth":  # 1.1: which depth network at which size, so backends compare side by side
         row.update(depth_backend=depth_backend(stage.facts), input_size=stage.facts.get("input_size"))
     flops = stage.manifest_entry.get("flops_per_item")

@@ -106,8 +106,8 @@ def bench_stage_side_by_side(models_dir: Path, name: str, manifest, cols: list[C
         base = sessions[BASELINE]
         feeds = sample_feeds(base, args.batch)
         reference = base.run(feeds)
-        for sess in sessions.values():
-            for _ in range(args.warmup):
+        for sess in sessions.values():  # at least one untimed call: an engine may compile for these shapes on it
+            for _ in range(max(args.warmup, 1)):
                 sess.session.run(None, feeds)
         times: dict[str, list[float]] = {c.label: [] for c in cols}
         start, r = time.perf_counter(), 0

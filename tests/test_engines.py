@@ -332,6 +332,21 @@ def test_batch_one_graphs_compile_static_and_other_batches_switch_to_the_file_as
     assert ov.session.shapes == ov.engine["shapes"] == "dynamic"  # switched once, at the batch-3 call, and stays
     with pytest.raises(ValueError, match="float64"):
         ov.session.run(None, {"frames": frames.astype(np.float64)})
+    for wrong in ((1, 20, 134), (2, 21, 135), (20, 135)):  # never the last call's answer, never a native crash
+        with pytest.raises(ValueError, match=r"has shape .* the model takes \['batch', 20, 135\]"):
+            ov.session.run(None, {"frames": np.zeros(wrong, np.float32)})
+    with pytest.raises(ValueError, match="unknown outputs"):
+        ov.session.run(["nope"], {"frames": frames[:1]})
+
+
+@needs_openvino
+def test_files_above_the_static_size_limit_compile_from_their_path(models, monkeypatch):
+    monkeypatch.setattr(OV, "STATIC_MAX_BYTES", 0)
+    ov = open_stage(models, "action", read_manifest(models), "openvino", 1, options=EngineOptions(cache_dir=None))
+    assert ov.engine["shapes"] == "dynamic"
+    with pytest.raises(ValueError, match="has shape"):
+        ov.session.run(None, {"frames": np.zeros((1, 20, 134), np.float32)})
+    assert ov.session.run(None, {"frames": np.zeros((2, 20, 135), np.float32)})[0].shape == (2, 36)
 
 
 @needs_openvino
@@ -387,7 +402,8 @@ def test_bench_times_every_stage_under_each_engine_side_by_side(models, tmp_path
 
     labels = "cpu,openvino" + (",openvino-bf16" if runtime.core.cpu.has_bf16() else "")
     rc = bench_main(["--models", str(models), "--providers", labels, "--stages", "pose,action", "--runs", "3",
-                     "--min-seconds", "0", "--warmup", "1", "--quick-peak", "--out", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")])
+                     "--min-seconds", "0", "--warmup", "1", "--quick-peak", "--out", str(tmp_path / "r.json"),
+                     "--plot", str(tmp_path / "r.png")])
     assert rc == 0
     rep = json.loads((tmp_path / "r.json").read_text())
     side = rep["engines"]

@@ -105,12 +105,18 @@ def _declared_shapes(metadata: dict[str, str]) -> dict[str, list]:
     return {t["name"]: t["shape"] for key in ("inputs", "outputs") for t in _declared_io(metadata, key)}
 
 
-def batch_one_shapes(declared_inputs: dict[str, list]) -> dict[str, list[int]] | None:
-    """Every input at batch 1 where the batch is its only symbolic dim (depth, action, detector, frame), else None.
+STATIC_MAX_BYTES = 64 * 2**20  # files up to this size are compiled at batch 1 (see batch_one_shapes)
 
-    OpenVINO runs a static-shape model faster than a dynamic one: the 0.2 ms action graph 10-20% faster
-    (shape inference and kernel selection per call), the big graphs 1-4% (BENCHMARKS.md). The pose graph
-    takes a depth map of any size, so it stays dynamic."""
+
+def batch_one_shapes(declared_inputs: dict[str, list]) -> dict[str, list[int]] | None:
+    """Every input at batch 1 where the batch is its only symbolic dim (depth, action, detector, frame), else
+    None: the pose graph takes a depth map of any size, so it stays dynamic.
+
+    OpenVINO runs a static-shape model faster: the 0.3 ms action graph by 10-20% (no shape inference or
+    kernel choice per call), the big graphs by 1-4% (BENCHMARKS.md). But a reshaped model is compiled from
+    memory, so a warm start must read the ONNX file and OpenVINO must hash the whole graph to find its
+    cached blob: the 485 MB depth file took 2.8 s instead of 1.0 s to open and stayed at 1.3 GB resident
+    instead of 0.84 GB. So only files up to STATIC_MAX_BYTES (action, yolov7-tiny) are compiled static."""
     shapes = {}
     for name, dims in declared_inputs.items():
         if not dims or any(isinstance(d, str) for d in dims[1:]) or not isinstance(dims[0], (str, int)):
@@ -122,25 +128,26 @@ def batch_one_shapes(declared_inputs: dict[str, list]) -> dict[str, list[int]] |
 class OpenVINOSession:
     """A compiled model behind onnxruntime's session interface: get_inputs(), get_outputs(), run(names, feeds).
 
-    A model compiled at batch 1 (`static`) serves batch-1 calls; the first call at another shape compiles the
-    file as it is (dynamic, from the cache where one is) in its place, once, so one compiled copy of the
-    weights is held at a time."""
+    A model compiled at batch 1 (`static`, see batch_one_shapes) serves batch-1 calls; the first
+    call at another shape the file takes compiles the file as it is (dynamic, through the cache) in its place,
+    once. A shape the file itself does not take is a ValueError, as onnxruntime's is an error."""
 
     def __init__(self, compiled, inputs: list[IOInfo], outputs: list[IOInfo],
                  static: dict[str, list[int]] | None = None, compile_dynamic=None) -> None:
         self._inputs, self._outputs = inputs, outputs
         self._names = {i.name for i in inputs}
-        self._static = static
+        self._accepts = {i.name: _ov().PartialShape([d if isinstance(d, int) else -1 for d in i.shape])
+                         for i in inputs}
         self._compile_dynamic = compile_dynamic
         self.record: dict | None = None  # the engine record that reports `shapes`; kept true when they change
-        self._use(compiled)
+        self._use(compiled, static)
 
-    def _use(self, compiled) -> None:
+    def _use(self, compiled, static: dict[str, list[int]] | None) -> None:
         """Run `compiled` from now on; a static model's input tensors keep their memory, so their arrays are held."""
-        self.compiled = compiled
-        self._request = compiled.create_infer_request()
+        request = compiled.create_infer_request()
+        self.compiled, self._request, self._static = compiled, request, static
         self._out_index = {o.get_any_name(): k for k, o in enumerate(compiled.outputs)}
-        self._views = {n: self._request.get_tensor(n).data for n in self._static} if self._static else None
+        self._views = {n: request.get_tensor(n).data for n in static} if static else None
 
     def get_inputs(self) -> list[IOInfo]:
         return list(self._inputs)
@@ -153,32 +160,43 @@ class OpenVINOSession:
         """What the next call runs on: `static batch 1` or `dynamic`."""
         return "static batch 1" if self._static else "dynamic"
 
+    def _check_shapes(self, feeds: dict[str, np.ndarray]) -> None:
+        for name, value in feeds.items():
+            if not self._accepts[name].compatible(_ov().PartialShape(list(value.shape))):
+                raise ValueError(f"input {name!r} has shape {list(value.shape)}; the model takes "
+                                 f"{next(i.shape for i in self._inputs if i.name == name)}")
+
     def run(self, output_names: list[str] | None, input_feed: dict, run_options=None) -> list[np.ndarray]:
         if input_feed.keys() != self._names:
             unknown = [k for k in input_feed if k not in self._names]
             missing = [k for k in self._names if k not in input_feed]
             raise ValueError(f"feeds do not match the model's inputs (unknown {unknown}, missing {missing})")
+        names = output_names or [o.name for o in self._outputs]
+        if any(n not in self._out_index for n in names):
+            raise ValueError(f"unknown outputs {[n for n in names if n not in self._out_index]}; the model has "
+                             f"{[o.name for o in self._outputs]}")
+        feeds = {k: np.asarray(v) for k, v in input_feed.items()}
         views = self._views
-        if views is not None and any(np.shape(v) != views[k].shape for k, v in input_feed.items()):
-            self._static = None  # another batch: the file as it is, compiled once, from now on
-            self._use(self._compile_dynamic())
+        if views is None or any(v.shape != views[k].shape for k, v in feeds.items()):
+            self._check_shapes(feeds)
+        if views is not None and any(v.shape != views[k].shape for k, v in feeds.items()):
+            self._use(self._compile_dynamic(), None)  # another batch: the file as it is, from now on
             views = None
             if self.record is not None:
                 self.record["shapes"] = self.shapes
         # copied into the request's own tensors: cheaper per call than infer(dict), which matters on small graphs
-        for name, value in input_feed.items():
-            target = views[name] if views is not None else None
-            if target is None:
+        for name, value in feeds.items():
+            if views is not None:
+                target = views[name]
+            else:
                 tensor = self._request.get_tensor(name)
-                value = np.asarray(value)
                 if tuple(tensor.shape) != value.shape:
                     tensor.shape = value.shape
                 target = tensor.data
-            if np.asarray(value).dtype != target.dtype:
-                raise ValueError(f"input {name!r} is {np.asarray(value).dtype}, the model takes {target.dtype}")
+            if value.dtype != target.dtype:
+                raise ValueError(f"input {name!r} is {value.dtype}, the model takes {target.dtype}")
             target[...] = value
         self._request.infer()
-        names = output_names or [o.name for o in self._outputs]
         return [self._request.get_output_tensor(self._out_index[n]).data.copy() for n in names]
 
 
@@ -205,24 +223,28 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
     if folder.path is not None:
         config["CACHE_DIR"] = str(folder.path)
     before = folder.snapshot()
+
+    def compile_dynamic():
+        """The file as it is, through OpenVINO's own cache."""
+        return _checked(path, _compile_step(path, lambda: core().compile_model(str(path), DEVICE, config)), hint)
+
     declared = _declared_shapes(metadata)
     static = batch_one_shapes({i["name"]: i["shape"] for i in _declared_io(metadata, "inputs")})
-    reshaped = _batch_one_model(path, static, declared) if static else None
+    reshaped = _batch_one_model(path, static, declared) if static and path.stat().st_size <= STATIC_MAX_BYTES else None
     if reshaped is not None:
-        model, (inputs, outputs) = reshaped
-        compiled = _compiled(path, model, config, hint)
+        model, inputs, outputs = reshaped
+        compiled = _checked(path, _compile_step(path, lambda: core().compile_model(model, DEVICE, config)), hint)
         del model, reshaped
     else:
-        static = None
-        compiled = _compiled(path, str(path), config, hint)
+        static, compiled = None, compile_dynamic()
         inputs, outputs = _io(compiled.inputs, declared), _io(compiled.outputs, declared)
-    after = folder.snapshot()
-    used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
     try:
         loaded = bool(compiled.get_property("LOADED_FROM_CACHE"))
     except Exception:  # older releases lack the property: judge by the folder alone
         loaded = None
-    session = OpenVINOSession(compiled, inputs, outputs, static, lambda: _compiled(path, str(path), config, hint))
+    after = folder.snapshot()
+    used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+    session = OpenVINOSession(compiled, inputs, outputs, static, compile_dynamic)
     engine = {"name": NAME, "version": version(), "device": core().get_property(DEVICE, "FULL_DEVICE_NAME"),
               "inference_precision": PRECISION_NAMES[used], "threads": threads, "shapes": session.shapes,
               "cache": cache_state(folder, before, after, loaded)}
@@ -231,16 +253,18 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
 
 
 def _batch_one_model(path: Path, static: dict[str, list[int]], declared: dict[str, list]):
-    """The file's model reshaped to `static` with its I/O as the file declares it, or None where it cannot be
-    reshaped (its inputs are not what its metadata says): the dynamic compile's I/O then meets the stage
-    contract's check and its message."""
+    """(model reshaped to `static`, the file's inputs, outputs), or None where its inputs are not the ones its
+    metadata names or do not take those shapes: the dynamic compile's I/O then meets the stage contract's
+    check and its message."""
     model = _compile_step(path, lambda: core().read_model(str(path)))
-    io = _io(model.inputs, declared), _io(model.outputs, declared)
+    if {p.get_any_name() for p in model.inputs} != set(static):
+        return None
+    inputs, outputs = _io(model.inputs, declared), _io(model.outputs, declared)
     try:
         model.reshape(static)
     except Exception:
         return None
-    return model, io
+    return model, inputs, outputs
 
 
 def _compile_step(path: Path, step):
@@ -252,9 +276,8 @@ def _compile_step(path: Path, step):
         raise RuntimeModelError(f"{path.name}: OpenVINO cannot compile it for {DEVICE}: {first}") from None
 
 
-def _compiled(path: Path, source, config: dict, hint: str):
-    """Compile `source` (the file's path, or its model reshaped) and check it runs where and how it was asked."""
-    compiled = _compile_step(path, lambda: core().compile_model(source, DEVICE, config))
+def _checked(path: Path, compiled, hint: str):
+    """`compiled`, if it runs where and how it was asked; no silent fallback."""
     devices = list(compiled.get_property("EXECUTION_DEVICES"))
     used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
     if devices != [DEVICE] or used != hint:
