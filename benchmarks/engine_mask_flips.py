@@ -32,11 +32,11 @@ from runtime.core.intrinsics import Intrinsics
 from runtime.engines import EngineOptions
 from runtime.session import open_stage, read_manifest
 from runtime.sources import open_source
-from sharp_ref.masking import mask_from_depth
 
 
 def pose_ratio(depth: np.ndarray) -> np.ndarray:
-    """d / max of the map resized as the pose graph resizes it (float64), the number its mask thresholds."""
+    """d / max of the map resized as the pose graph resizes it (float64): the number its mask thresholds
+    (`sharp_ref.masking.mask_from_depth`: bilinear, no antialias, the resized map's max; these maps are > 0)."""
     d = torch.nn.functional.interpolate(torch.from_numpy(depth[None, None]), size=(POSE_INPUT_SIZE,) * 2,
                                         mode="bilinear", align_corners=False)[0, 0].numpy()
     return d / d.max()
@@ -66,8 +66,7 @@ def main() -> None:
         feeds = SI.depth_inputs(rgb, depth[base].facts)
         maps = {e: depth[e].run(feeds)["depth"][0].astype(np.float64) for e in (base, other)}
         ratio = {e: pose_ratio(m) for e, m in maps.items()}
-        keep = {e: mask_from_depth(torch.from_numpy(m[None, None]), (POSE_INPUT_SIZE, POSE_INPUT_SIZE),
-                                   torch.tensor([t], dtype=torch.float64))[0, 0].numpy() > 0 for e, m in maps.items()}
+        keep = {e: r >= t for e, r in ratio.items()}
         flipped = keep[base] != keep[other]
         frames, flips, kept = frames + 1, flips + int(flipped.sum()), kept + int(keep[base].sum())
         worst["depth_rel"] = max(worst["depth_rel"], float(np.abs(maps[other] - maps[base]).max() / maps[base].max()))

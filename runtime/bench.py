@@ -82,6 +82,12 @@ def summarise(times_ms: list[float], batch: int) -> dict:
             "items_per_s": batch * 1000.0 / med}
 
 
+def engine_brief(engine: dict) -> dict:
+    """A bench row's engine: name, version, device, inference precision, and OpenVINO's compiled shapes."""
+    return {k: engine.get(k) for k in ("name", "version", "device", "inference_precision")} | \
+        ({"shapes": engine["shapes"]} if "shapes" in engine else {})
+
+
 def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, threads: int, batch: int,
                 warmup: int, runs: int, min_seconds: float, options=None) -> tuple[dict, StageSession]:
     reset = _reset_hwm()
@@ -93,8 +99,7 @@ def bench_stage(models_dir: Path, stage_name: str, manifest, provider: str, thre
            "peak_rss_mb": hwm / 1024 if (hwm is not None and reset) else None,
            "precision": stage.metadata.get(C.META_PRECISION, "fp32"), "untrained": stage.untrained,
            "providers": stage.providers,
-           "engine": {k: stage.engine[k] for k in ("name", "version", "device", "inference_precision", "shapes")
-                      if k in stage.engine}}
+           "engine": engine_brief(stage.engine)}
     if stage_name == "depth":  # 1.1: which depth network at which size, so backends compare side by side
         row.update(depth_backend=depth_backend(stage.facts), input_size=stage.facts.get("input_size"))
     flops = stage.manifest_entry.get("flops_per_item")

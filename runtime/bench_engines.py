@@ -88,9 +88,9 @@ def _timed(fn, *args) -> float:
 
 
 def _engine_brief(engine: dict) -> dict:
-    brief = {k: engine.get(k) for k in ("name", "version", "device", "inference_precision")}
-    if "shapes" in engine:
-        brief["shapes"] = engine["shapes"]
+    from runtime.bench import engine_brief
+
+    brief = engine_brief(engine)
     cache = engine.get("cache")
     if cache:
         brief["cache"] = cache.get("state")

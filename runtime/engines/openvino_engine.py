@@ -89,20 +89,15 @@ def _io(ports, declared: dict[str, list]) -> list[IOInfo]:
             for p in ports]
 
 
-def _declared_io(metadata: dict[str, str], key: str) -> list[dict]:
-    """The file's `sharp.io` inputs or outputs (symbolic dims by name); [] where it cannot be read."""
+def _declared_shapes(metadata: dict[str, str], key: str) -> dict[str, list]:
+    """name -> shape of the file's `sharp.io` inputs or outputs (symbolic dims by name); {} where unreadable."""
     from runtime.core import contract as C
 
     try:
         io = json.loads(metadata.get(C.META_IO, "{}"))
-        return [{"name": t["name"], "shape": list(t["shape"])} for t in io.get(key, [])]
+        return {t["name"]: list(t["shape"]) for t in io.get(key, [])}
     except (ValueError, TypeError, KeyError, AttributeError):
-        return []
-
-
-def _declared_shapes(metadata: dict[str, str]) -> dict[str, list]:
-    """name -> shape from the file's `sharp.io`, for inputs and outputs alike."""
-    return {t["name"]: t["shape"] for key in ("inputs", "outputs") for t in _declared_io(metadata, key)}
+        return {}
 
 
 STATIC_MAX_BYTES = 64 * 2**20  # files up to this size are compiled at batch 1 (see batch_one_shapes)
@@ -136,7 +131,8 @@ class OpenVINOSession:
                  static: dict[str, list[int]] | None = None, compile_dynamic=None) -> None:
         self._inputs, self._outputs = inputs, outputs
         self._names = {i.name for i in inputs}
-        self._accepts = {i.name: _ov().PartialShape([d if isinstance(d, int) else -1 for d in i.shape])
+        # the file's own input shapes: what any call may feed, whichever compile serves it
+        self._accepts = {i.name: (_ov().PartialShape([d if isinstance(d, int) else -1 for d in i.shape]), i.shape)
                          for i in inputs}
         self._compile_dynamic = compile_dynamic
         self.record: dict | None = None  # the engine record that reports `shapes`; kept true when they change
@@ -145,7 +141,7 @@ class OpenVINOSession:
     def _use(self, compiled, static: dict[str, list[int]] | None) -> None:
         """Run `compiled` from now on; a static model's input tensors keep their memory, so their arrays are held."""
         request = compiled.create_infer_request()
-        self.compiled, self._request, self._static = compiled, request, static
+        self.compiled, self._request = compiled, request
         self._out_index = {o.get_any_name(): k for k, o in enumerate(compiled.outputs)}
         self._views = {n: request.get_tensor(n).data for n in static} if static else None
 
@@ -158,13 +154,13 @@ class OpenVINOSession:
     @property
     def shapes(self) -> str:
         """What the next call runs on: `static batch 1` or `dynamic`."""
-        return "static batch 1" if self._static else "dynamic"
+        return "static batch 1" if self._views is not None else "dynamic"
 
     def _check_shapes(self, feeds: dict[str, np.ndarray]) -> None:
         for name, value in feeds.items():
-            if not self._accepts[name].compatible(_ov().PartialShape(list(value.shape))):
-                raise ValueError(f"input {name!r} has shape {list(value.shape)}; the model takes "
-                                 f"{next(i.shape for i in self._inputs if i.name == name)}")
+            accepts, declared = self._accepts[name]
+            if not accepts.compatible(_ov().PartialShape(list(value.shape))):
+                raise ValueError(f"input {name!r} has shape {list(value.shape)}; the model takes {declared}")
 
     def run(self, output_names: list[str] | None, input_feed: dict, run_options=None) -> list[np.ndarray]:
         if input_feed.keys() != self._names:
@@ -177,9 +173,10 @@ class OpenVINOSession:
                              f"{[o.name for o in self._outputs]}")
         feeds = {k: np.asarray(v) for k, v in input_feed.items()}
         views = self._views
-        if views is None or any(v.shape != views[k].shape for k, v in feeds.items()):
+        other_batch = views is not None and any(v.shape != views[k].shape for k, v in feeds.items())
+        if views is None or other_batch:
             self._check_shapes(feeds)
-        if views is not None and any(v.shape != views[k].shape for k, v in feeds.items()):
+        if other_batch:
             self._use(self._compile_dynamic(), None)  # another batch: the file as it is, from now on
             views = None
             if self.record is not None:
@@ -224,19 +221,20 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
         config["CACHE_DIR"] = str(folder.path)
     before = folder.snapshot()
 
-    def compile_dynamic():
-        """The file as it is, through OpenVINO's own cache."""
-        return _checked(path, _compile_step(path, lambda: core().compile_model(str(path), DEVICE, config)), hint)
+    def compile_from(source):
+        """`source` (the file's path, or its model reshaped) compiled and checked, through OpenVINO's own cache."""
+        return _checked(path, _compile_step(path, lambda: core().compile_model(source, DEVICE, config)), hint)
 
-    declared = _declared_shapes(metadata)
-    static = batch_one_shapes({i["name"]: i["shape"] for i in _declared_io(metadata, "inputs")})
+    declared_inputs = _declared_shapes(metadata, "inputs")
+    declared = {**declared_inputs, **_declared_shapes(metadata, "outputs")}
+    static = batch_one_shapes(declared_inputs)
     reshaped = _batch_one_model(path, static, declared) if static and path.stat().st_size <= STATIC_MAX_BYTES else None
     if reshaped is not None:
         model, inputs, outputs = reshaped
-        compiled = _checked(path, _compile_step(path, lambda: core().compile_model(model, DEVICE, config)), hint)
+        compiled = compile_from(model)
         del model, reshaped
     else:
-        static, compiled = None, compile_dynamic()
+        static, compiled = None, compile_from(str(path))
         inputs, outputs = _io(compiled.inputs, declared), _io(compiled.outputs, declared)
     try:
         loaded = bool(compiled.get_property("LOADED_FROM_CACHE"))
@@ -244,7 +242,7 @@ def open_model(path: Path, choice: str, threads: int, options: EngineOptions, sh
         loaded = None
     after = folder.snapshot()
     used = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
-    session = OpenVINOSession(compiled, inputs, outputs, static, compile_dynamic)
+    session = OpenVINOSession(compiled, inputs, outputs, static, lambda: compile_from(str(path)))
     engine = {"name": NAME, "version": version(), "device": core().get_property(DEVICE, "FULL_DEVICE_NAME"),
               "inference_precision": PRECISION_NAMES[used], "threads": threads, "shapes": session.shapes,
               "cache": cache_state(folder, before, after, loaded)}
